@@ -411,22 +411,23 @@ def _gf_map(
     nr, pr = cfg.gf_max_route_lanes, cfg.gf_route_points
     route = np.zeros((nr, pr, 3), F32)
     route_mask = np.zeros((nr, pr), bool)
+
+    def fill(rows: np.ndarray, mask: np.ndarray, idx: np.ndarray) -> None:
+        """Ego-frame x, y, heading of the chosen lanes, clipped to the radius and resampled."""
+        if not len(idx):
+            return
+        pts = pose.apply_inverse(_clip_resample_lanes(index, idx, origin, r, rows.shape[1], stack=False))
+        rows[: len(idx), :, 0:2] = pts
+        rows[: len(idx), :, 2] = _headings_rows(pts)
+        mask[: len(idx)] = True
+
     first = lane_idx[:nl]
+    fill(lanes, lanes_mask, first)
     if len(first):
-        pts = pose.apply_inverse(_clip_resample_lanes(index, first, origin, r, pl, stack=False))
-        k = len(first)
-        lanes[:k, :, 0:2] = pts
-        lanes[:k, :, 2] = _headings_rows(pts)
         cols = [3 + _GF_TL_COL[lights.get(index.ids[int(i)], TrafficLightState.UNKNOWN)] for i in first]
-        lanes[np.arange(k), :, cols] = 1.0
-        lanes_mask[:k] = True
+        lanes[np.arange(len(first)), :, cols] = 1.0
     on_route = np.array([i for i in lane_idx if index.ids[int(i)] in route_ids][:nr], np.int64)
-    if len(on_route):
-        pts = pose.apply_inverse(_clip_resample_lanes(index, on_route, origin, r, pr, stack=False))
-        k = len(on_route)
-        route[:k, :, 0:2] = pts
-        route[:k, :, 2] = _headings_rows(pts)
-        route_mask[:k] = True
+    fill(route, route_mask, on_route)
     out["gf_lanes"] = lanes
     out["gf_lanes_mask"] = lanes_mask
     out["gf_route_lanes"] = route

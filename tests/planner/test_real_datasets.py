@@ -32,6 +32,7 @@ from planner.vlm.model import VLMPlanner
 from planner.vlm.prompt import prepare_images, scale_intrinsics
 from tests.drivecore.test_features_logs import straight_log, turn_log
 from tests.drivevqa.helpers import CAMS, store_of, with_cameras
+from tests.planner.helpers import save_tiny_llama_and_clip
 
 IMG_W, IMG_H = 48, 24
 CAM_YAW = {"CAM_F0": 0.0, "CAM_L0": np.pi / 2, "CAM_R0": -np.pi / 2, "CAM_B0": np.pi}
@@ -317,31 +318,7 @@ def test_guided_planner_on_real_rows_equals_its_base_at_init(real, variant):
 
 
 def test_pretrained_llm_and_clip_load_through_the_cli_paths(real, tmp_path, capsys):
-    from transformers import CLIPVisionConfig, CLIPVisionModel, LlamaConfig, LlamaForCausalLM
-
-    from planner.vlm.tokenizer import build_tokenizer
-
-    tok = build_tokenizer(vocab_size=400)
-    llm_dir, vis_dir = tmp_path / "llm", tmp_path / "clip"
-    torch.manual_seed(1)
-    llama = LlamaForCausalLM(
-        LlamaConfig(
-            vocab_size=len(tok),
-            hidden_size=48,
-            intermediate_size=96,
-            num_hidden_layers=1,
-            num_attention_heads=4,
-            num_key_value_heads=4,
-            pad_token_id=tok.pad_token_id,
-        )
-    )
-    llama.save_pretrained(llm_dir)
-    tok.save_pretrained(llm_dir)
-    CLIPVisionModel(
-        CLIPVisionConfig(
-            hidden_size=24, intermediate_size=48, num_hidden_layers=1, num_attention_heads=2, image_size=32
-        )
-    ).save_pretrained(vis_dir)
+    llm_dir, vis_dir, llama, _ = save_tiny_llama_and_clip(tmp_path)
     run = tmp_path / "run"
     args = ["train", "--stage", "1", "--data", str(real["dvqa"]), "--out", str(run), "--steps", "2"]
     args += ["--batch-size", "2", "--llm-path", str(llm_dir), "--vision-path", str(vis_dir), "--quiet"]

@@ -9,6 +9,7 @@ from planner.testing import random_camera_rig, random_feature_sample, random_ima
 from planner.vlm import VLMConfig, VLMPlanner, trainable_for_stage
 from planner.vlm.pe3d import PositionEncoding3D
 from planner.vlm.prompt import navigation_instruction, prepare_images
+from tests.planner.helpers import save_tiny_llama_and_clip
 
 
 def _batch(n=2, cams=2):
@@ -99,37 +100,7 @@ def test_last_k_guidance_tokens():
 
 
 def test_pretrained_paths_load(tmp_path):
-    from transformers import CLIPVisionConfig, CLIPVisionModel, LlamaConfig, LlamaForCausalLM
-
-    from planner.vlm.tokenizer import build_tokenizer
-
-    tok = build_tokenizer(vocab_size=400)
-    llm_dir, vis_dir = tmp_path / "llm", tmp_path / "clip"
-    torch.manual_seed(1)
-    llama = LlamaForCausalLM(
-        LlamaConfig(
-            vocab_size=len(tok),
-            hidden_size=48,
-            intermediate_size=96,
-            num_hidden_layers=1,
-            num_attention_heads=4,
-            num_key_value_heads=4,
-            pad_token_id=tok.pad_token_id,
-        )
-    )
-    llama.save_pretrained(llm_dir)
-    tok.save_pretrained(llm_dir)
-    clip = CLIPVisionModel(
-        CLIPVisionConfig(
-            hidden_size=24,
-            intermediate_size=48,
-            num_hidden_layers=1,
-            num_attention_heads=2,
-            image_size=32,
-            patch_size=16,
-        )
-    )
-    clip.save_pretrained(vis_dir)
+    llm_dir, vis_dir, llama, clip = save_tiny_llama_and_clip(tmp_path)
     m = VLMPlanner("gameformer-tiny", VLMConfig(llm_path=str(llm_dir), vision_path=str(vis_dir))).eval()
     assert m.hidden == 48 and m.vision.image_size == 32 and m.vision.hidden == 24
     ref = llama.model.layers[0].self_attn.q_proj.weight
