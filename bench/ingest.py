@@ -5,7 +5,14 @@ the project's writers as Foxglove MCAP and as a ROS 2 bag (sqlite3), measured in
 
 * ``bare``: iterate and decode every message with the underlying library alone
   (``mcap`` + ``mcap_protobuf`` decoder factory / ``rosbags`` AnyReader + deserialize);
+* ``bare+store``: the same, plus putting every image into a scene store (its sha256 and the
+  write of ``images.bin``): the floor of any ingest that keeps the images;
+* ``bare+crc`` (MCAP only, for reference): the library read with ``validate_crcs=True``, the
+  chunk check ingest always does;
 * ``ingest``: the drivecore source (decode, assemble, check images, stream them into the store).
+
+The variants run interleaved (one of each per round, ``--repeats`` rounds) so a change of load
+on the shared host hits them alike; medians are reported, with the load average at the start.
 
 Goal: ingest <= 2x bare. Memory: tracemalloc peak of one ingest for the log and a 4x longer one
 (goal: ratio < 1.5, images are streamed), plus the peak RSS of each ingest in a fresh process.
@@ -18,6 +25,7 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import os
 import resource
 import shutil
 import statistics
@@ -27,6 +35,7 @@ import tempfile
 import time
 import tracemalloc
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -87,7 +96,7 @@ def _store_sink(store_dir: Path):  # type: ignore[no-untyped-def]
     return w, done
 
 
-def bare_mcap(path: Path, store_dir: Path | None = None) -> int:
+def bare_mcap(path: Path, store_dir: Path | None = None, validate_crcs: bool = False) -> int:
     from mcap.decoder import DecoderFactory
     from mcap.reader import make_reader
     from mcap_protobuf.decoder import DecoderFactory as Proto
@@ -99,7 +108,8 @@ def bare_mcap(path: Path, store_dir: Path | None = None) -> int:
     n = 0
     sink = _store_sink(store_dir) if store_dir else None
     with open(path, "rb") as f:
-        for _, ch, m, msg in make_reader(f, decoder_factories=[Proto(), Json()]).iter_decoded_messages():
+        reader = make_reader(f, validate_crcs=validate_crcs, decoder_factories=[Proto(), Json()])
+        for _, ch, m, msg in reader.iter_decoded_messages():
             n += 1
             if sink and ch.topic.endswith("image_rect_compressed"):
                 sink[0].add_image(ch.topic, m.log_time, msg.data)
@@ -127,17 +137,20 @@ def bare_ros2(path: Path, store_dir: Path | None = None) -> int:
 _RUN = [0]
 
 
-def median_wall_cpu(fn, repeats: int) -> tuple[float, float]:  # type: ignore[no-untyped-def]
-    """(median wall s, median CPU s of this process). The host is shared and loaded, so CPU
-    time (user + system of this process: what the code itself costs) is the steadier figure."""
-    walls, cpus = [], []
+def median_wall_cpu(fns: dict[str, Any], repeats: int) -> dict[str, tuple[float, float]]:
+    """Per variant (median wall s, median CPU s of this process), the variants interleaved
+    round by round. The host is shared and loaded, so CPU time (user + system of this process,
+    all its threads: what the code itself costs) is the steadier figure."""
+    walls: dict[str, list[float]] = {k: [] for k in fns}
+    cpus: dict[str, list[float]] = {k: [] for k in fns}
     for _ in range(repeats):
-        gc.collect()
-        w0, c0 = time.perf_counter(), time.process_time()
-        fn()
-        cpus.append(time.process_time() - c0)
-        walls.append(time.perf_counter() - w0)
-    return statistics.median(walls), statistics.median(cpus)
+        for k, fn in fns.items():
+            gc.collect()
+            w0, c0 = time.perf_counter(), time.process_time()
+            fn()
+            cpus[k].append(time.process_time() - c0)
+            walls[k].append(time.perf_counter() - w0)
+    return {k: (statistics.median(walls[k]), statistics.median(cpus[k])) for k in fns}
 
 
 def ingest(src: str, path: Path, store_dir: Path) -> None:
@@ -197,9 +210,17 @@ def main() -> None:
             path = files[(fmt, "1x")]
             n_msgs = bare(path)  # warm-up (imports, page cache) for both sides
             ingest(src, path, tmp / "store")
-            t_bare, c_bare = median_wall_cpu(lambda p=path, b=bare: b(p), args.repeats)
-            t_floor, c_floor = median_wall_cpu(lambda p=path, b=bare: b(p, tmp / "store"), args.repeats)
-            t_ing, c_ing = median_wall_cpu(lambda p=path, s=src: ingest(s, p, tmp / "store"), args.repeats)
+            load = os.getloadavg()[0]
+            variants: dict[str, Any] = {
+                "bare": lambda p=path, b=bare: b(p),
+                "floor": lambda p=path, b=bare: b(p, tmp / "store"),
+                "ingest": lambda p=path, s=src: ingest(s, p, tmp / "store"),
+            }
+            if fmt == "mcap":
+                variants["crc"] = lambda p=path: bare_mcap(p, validate_crcs=True)
+            med = median_wall_cpu(variants, args.repeats)
+            (t_bare, c_bare), (t_floor, c_floor), (t_ing, c_ing) = med["bare"], med["floor"], med["ingest"]
+            c_crc = med["crc"][1] if "crc" in med else None
             _clean(tmp)
             size = sum(f.stat().st_size for f in ([path] if path.is_file() else path.iterdir()))
             rows.append(
@@ -217,6 +238,9 @@ def main() -> None:
                     "ingest_cpu_s": c_ing,
                     "cpu_ratio": c_ing / c_bare,
                     "cpu_ratio_vs_bare+store": c_ing / c_floor,
+                    "bare+crc_cpu_s": c_crc,
+                    "cpu_ratio_vs_bare+crc": c_ing / c_crc if c_crc else None,
+                    "load_avg_1min": load,
                     "goal": "<=2",
                 }
             )
@@ -265,10 +289,12 @@ def main() -> None:
                 [
                     "format",
                     "bare_cpu_s",
+                    "bare+crc_cpu_s",
                     "bare+store_cpu_s",
                     "ingest_cpu_s",
                     "cpu_ratio",
                     "cpu_ratio_vs_bare+store",
+                    "load_avg_1min",
                     "goal",
                 ],
             )

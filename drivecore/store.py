@@ -33,6 +33,7 @@ import hashlib
 import json
 import os
 import shutil
+import threading
 from array import array
 from collections.abc import Iterable, Iterator
 from dataclasses import asdict
@@ -251,15 +252,31 @@ class LogWriter:
             if im.data is not None and not self._index.has(im.camera, int(im.t_ns)):
                 self.add_image(im.camera, im.t_ns, im.data, im.format, im.width, im.height)
         self._bin.flush()
-        os.fsync(self._bin.fileno())
-        self._bin.close()
-        d = self.stage
-        _write_ego(d / "ego.parquet", log.ego)
-        _write_agents(d, log.agents)
-        _write_map(d, log.map)
-        _write_lights(d / "traffic_lights.parquet", log.traffic_lights)
-        _write_tags(d / "tags.parquet", log.tags)
-        _write_table(d / "images.parquet", self._index.table())
+        # images.bin must be on disk before the manifest says the log is complete; the fsync
+        # waits on the disk without the GIL, so it runs beside the table writes below
+        sync_error: list[BaseException] = []
+
+        def _sync(fd: int = self._bin.fileno()) -> None:
+            try:
+                os.fsync(fd)
+            except BaseException as e:  # re-raised in this thread after the join
+                sync_error.append(e)
+
+        syncer = threading.Thread(target=_sync, name=f"fsync-{self.log_id}", daemon=True)
+        syncer.start()
+        try:
+            d = self.stage
+            _write_ego(d / "ego.parquet", log.ego)
+            _write_agents(d, log.agents)
+            _write_map(d, log.map)
+            _write_lights(d / "traffic_lights.parquet", log.traffic_lights)
+            _write_tags(d / "tags.parquet", log.tags)
+            _write_table(d / "images.parquet", self._index.table())
+        finally:
+            syncer.join()
+            self._bin.close()
+        if sync_error:
+            raise sync_error[0]
         atomic_write_json(d / "meta.json", _meta_record(log, len(self._index)))
         files = sorted(p.name for p in d.iterdir() if p.is_file() and not p.name.startswith("."))
         entries: dict[str, dict[str, Any]] = {}
@@ -713,6 +730,64 @@ class LogReader:
             images=self.images,
             tags=self.tags,
         )
+
+    # ---------------------------------------------------------------- bulk image reads
+    @functools.cached_property
+    def image_rows(self) -> dict[tuple[str, int], tuple[int, int, str, str, int, int]]:
+        """The image index by (camera, t_ns): (offset, length, sha256 hex, format, width,
+        height); offset and length in bytes into ``images.bin``, width and height in pixels."""
+        t = self._image_index
+        cols = [
+            t.column(c).to_pylist()
+            for c in ("camera", "t_ns", "offset", "length", "sha256", "format", "width", "height")
+        ]
+        return {(c, int(x)): (o, n, s, f, w, h) for c, x, o, n, s, f, w, h in zip(*cols)}
+
+    def check_image_index(self) -> None:
+        """Cheap integrity check before trusting the index's sha256 digests as image ids:
+        ``images.parquet`` must hash to the manifest's sha256 (a small file) and ``images.bin``
+        must have the manifest's size. The image bytes themselves are not rehashed (their
+        digests were taken by the store writer from the bytes it wrote; :meth:`verify` rehashes
+        them). Raises :class:`StoreError` naming the file."""
+        files = self.manifest.get("files", {})
+        idx, blob = files.get("images.parquet"), files.get("images.bin")
+        if idx is None or blob is None:
+            raise StoreError(f"{self.folder}: manifest lists no image index")
+        p = self.folder / "images.parquet"
+        if not p.is_file() or file_sha256(p) != idx["sha256"]:
+            raise StoreError(f"{p}: content does not match the manifest (corrupt or altered)")
+        b = self.folder / "images.bin"
+        if not b.is_file() or b.stat().st_size != blob["bytes"]:
+            raise StoreError(f"{b}: size does not match the manifest (corrupt or truncated)")
+
+    def read_images(self, keys: Iterable[tuple[str, int]]) -> tuple[np.ndarray, np.ndarray]:
+        """The encoded bytes of several images, (camera, t_ns) each, gathered into one buffer
+        with one open of ``images.bin`` and one read per image straight into the buffer (no
+        intermediate ``bytes``). Returns ``(data, bounds)``: uint8 ``data`` and int64 ``bounds``
+        of len(keys) + 1 byte offsets (image ``i`` is ``data[bounds[i]:bounds[i + 1]]``)."""
+        pos = self.image_rows
+        spans = []
+        for cam, t in keys:
+            r = pos.get((cam, int(t)))
+            if r is None:
+                raise KeyError(f"log {self.log_id}: no image for {cam} at t_ns={t}")
+            spans.append((r[0], r[1]))
+        bounds = np.zeros(len(spans) + 1, np.int64)
+        if spans:
+            np.cumsum([n for _, n in spans], out=bounds[1:])
+        data = np.empty(int(bounds[-1]), np.uint8)
+        view = data.data  # a writable byte view of the buffer
+        path = self.folder / "images.bin"
+        with open(path, "rb", buffering=0) as f:
+            for (off, n), a in zip(spans, bounds[:-1].tolist()):
+                f.seek(off)
+                got = 0
+                while got < n:  # a raw read may return fewer bytes than asked for
+                    k = f.readinto(view[a + got : a + n])
+                    if not k:
+                        raise StoreError(f"{path}: truncated (image at offset {off})")
+                    got += k
+        return data, bounds
 
 
 class SceneStore:

@@ -1,9 +1,10 @@
 """Ingest MCAP recordings: Foxglove protobuf, ROS 2 CDR (``ros2msg``/``ros2idl``), ROS 1 and JSON.
 
-The file is read **linearly** with ``mcap``'s :class:`~mcap.stream_reader.StreamReader` (no summary
-or index needed), so a truncated file (no footer/summary) still gives every message before the
-damage; the byte offset where reading stopped is reported. Chunks are decompressed and their CRC
-checked one by one: a chunk with a bad CRC is skipped and counted, the rest of the file is read.
+The file is read **linearly** by :mod:`drivecore.ingest.mcap_scan` (no summary or index needed),
+so a truncated file (no footer/summary) still gives every message before the damage; the byte
+offset where reading stopped is reported. Chunks are decompressed and their CRC checked one by
+one: a chunk with a bad CRC is skipped and counted, the rest of the file is read. Message
+payloads are handed to the decoders as views into the decompressed chunk (no copy).
 
 Decoders, chosen per schema/message encoding (REFERENCE.md 3.3):
 
@@ -22,6 +23,7 @@ from __future__ import annotations
 
 import json
 import logging
+import struct
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -29,7 +31,7 @@ from typing import Any
 from drivecore.errors import SourceError
 from drivecore.ingest.profiles import Profile, builtin_profiles, load_profile
 from drivecore.ingest.registry import IngestOptions, IngestReport, register_source
-from drivecore.ingest.ros_common import LogAssembler, dispatch, handler_for
+from drivecore.ingest.ros_common import LogAssembler, dispatch, handler_for, needs_decode
 from drivecore.store import SceneStore
 
 logger = logging.getLogger(__name__)
@@ -57,6 +59,10 @@ def _ros2_typestore(schema_name: str, encoding: str, text: str) -> Any:
     return store
 
 
+def _json_payload(data: Any) -> Any:
+    return json.loads(bytes(data))
+
+
 class _Decoders:
     """Decoder per (schema id, message encoding), built on first use; None when undecodable."""
 
@@ -75,18 +81,26 @@ class _Decoders:
             return self.cache[key]
         dec: Callable[[bytes], Any] | None = None
         try:
+            # payloads arrive as memoryviews into the chunk buffer: protobuf parses them as they
+            # are, the other decoders get bytes
             if encoding == "json":
-                dec = json.loads
+                dec = _json_payload
             elif encoding == "protobuf":
                 dec = self.proto.decoder_for(encoding, schema)
             elif encoding == "ros1":
-                dec = self.ros1.decoder_for(encoding, schema)
+                ros1 = self.ros1.decoder_for(encoding, schema)
+                if ros1 is not None:
+
+                    def _ros1(data: Any, _d: Any = ros1) -> Any:
+                        return _d(bytes(data))
+
+                    dec = _ros1
             elif encoding == "cdr" and schema is not None and schema.encoding in ("ros2msg", "ros2idl"):
                 name = schema.name if "/msg/" in schema.name else schema.name.replace("/", "/msg/", 1)
                 store = _ros2_typestore(name, schema.encoding, schema.data.decode())
 
-                def _cdr(data: bytes, _s: Any = store, _n: str = name) -> Any:
-                    return _s.deserialize_cdr(data, _n)
+                def _cdr(data: Any, _s: Any = store, _n: str = name) -> Any:
+                    return _s.deserialize_cdr(bytes(data), _n)
 
                 dec = _cdr
 
@@ -120,8 +134,8 @@ def read_mcap(
 ) -> IngestReport:
     """Ingest one MCAP file into ``store``; see the module docstring."""
     from mcap.exceptions import McapError
-    from mcap.records import Channel, Chunk, DataEnd, Footer, Header, Message, Metadata, Schema
-    from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
+
+    from drivecore.ingest import mcap_scan as ms
 
     path = Path(path)
     size = path.stat().st_size
@@ -131,8 +145,6 @@ def read_mcap(
         if f.read(8) != MCAP_MAGIC:
             raise SourceError(path, "not an MCAP file (bad magic bytes)")
         summary_channels = _summary_channels(f)
-        f.seek(0)
-        reader = StreamReader(f, emit_chunks=True, validate_crcs=False, record_size_limit=1 << 31)
         schemas: dict[int, Any] = {}
         channels: dict[int, Any] = {}
         decoders = _Decoders()
@@ -143,7 +155,6 @@ def read_mcap(
         routes: dict[int, Any] = {}
         unknown_topics: dict[str, str] = {}
         n_messages = 0
-        offset = 0
         complete = False
 
         def start(first_channels: list[tuple[str, str]]) -> LogAssembler:
@@ -157,114 +168,115 @@ def read_mcap(
                 _metadata(a, md)
             return a
 
-        def route(ch: Any, a: LogAssembler) -> Any:
-            if ch.id in routes:
-                return routes[ch.id]
+        def route(channel_id: int, a: LogAssembler) -> Any:
+            """What to do with a channel's messages, decided once per channel id."""
+            ch = channels.get(channel_id)
+            if ch is None:
+                return ("no_channel",)  # not cached: the channel record may still come
             schema = schemas.get(ch.schema_id)
             typ = schema.name if schema is not None else ""
             assert profile is not None
             role, cam = profile.role_of(ch.topic, typ)
-            r: Any = None
+            r: Any
             if role is None:
                 unknown_topics[ch.topic] = typ or "(no schema)"
+                r = ("unhandled",)
             else:
                 handler = handler_for(typ, json_encoded=ch.message_encoding == "json")
                 if handler is None:
                     a.warn(f"{ch.topic}: no reader for message type {typ!r}; skipped")
-                    r = ("unknown_type", typ)
+                    r = ("unknown_type", f"unknown_type:{typ}")
                 else:
                     dec = decoders.get(schema, ch.message_encoding)
                     if dec is None:
                         err = decoders.errors.get((ch.schema_id, ch.message_encoding), "unsupported encoding")
                         a.warn(f"{ch.topic}: cannot decode {ch.message_encoding}/{typ} ({err}); skipped")
-                        r = ("undecodable",)
+                        r = ("undecodable", f"undecodable:{ch.topic}")
                     else:
-                        r = (handler, role, cam, dec)
-            routes[ch.id] = r
+                        r = (handler, role, cam, dec, ch.topic)
+            routes[channel_id] = r
             return r
 
-        def handle(rec: Any) -> None:
-            nonlocal header_profile, asm, n_messages
-            if isinstance(rec, Header):
-                header_profile = rec.profile
-            elif isinstance(rec, Schema):
+        def message(channel_id: int, log_time: int, data: Any) -> None:
+            nonlocal asm, n_messages
+            if asm is None:
+                chans = [
+                    (c.topic, schemas[c.schema_id].name if c.schema_id in schemas else "")
+                    for c in channels.values()
+                ]
+                asm = start(chans)
+            n_messages += 1
+            r = routes.get(channel_id) or route(channel_id, asm)
+            if len(r) < 5:
+                kind = r[0]
+                if kind == "no_channel":
+                    asm.count("message_without_channel")
+                elif kind == "unhandled":
+                    asm.count("unhandled_topic_messages")
+                else:
+                    asm.count(r[1])
+                return
+            handler, role, cam, dec, topic = r
+            if not needs_decode(asm, handler, cam):
+                return
+            try:
+                msg = dec(data)
+            except Exception as e:  # noqa: BLE001 - any decoder failure is one bad message
+                asm.count(f"undecodable:{topic}")
+                if asm.dropped[f"undecodable:{topic}"] == 1:
+                    asm.warn(f"{topic}: message at t_ns={log_time} failed to decode ({e}); skipped")
+                return
+            dispatch(asm, handler, role, cam, msg, log_time, topic)
+
+        def record(op: int, rec: Any) -> None:
+            nonlocal header_profile, complete
+            if op == ms.OP_SCHEMA:
                 schemas[rec.id] = rec
-            elif isinstance(rec, Channel):
+            elif op == ms.OP_CHANNEL:
                 channels[rec.id] = rec
-            elif isinstance(rec, Metadata):
+            elif op == ms.OP_METADATA:
                 if asm is None:
                     pending_meta.append(rec)
                 else:
                     _metadata(asm, rec)
-            elif isinstance(rec, Message):
-                if asm is None:
-                    chans = [
-                        (c.topic, schemas[c.schema_id].name if c.schema_id in schemas else "")
-                        for c in channels.values()
-                    ]
-                    asm = start(chans)
-                n_messages += 1
-                ch = channels.get(rec.channel_id)
-                if ch is None:
-                    asm.count("message_without_channel")
-                    return
-                r = route(ch, asm)
-                if r is None:
-                    asm.count("unhandled_topic_messages")
-                    return
-                if r[0] == "undecodable":
-                    asm.count(f"undecodable:{ch.topic}")
-                    return
-                if r[0] == "unknown_type":
-                    asm.count(f"unknown_type:{r[1]}")
-                    return
-                handler, role, cam, dec = r
-                try:
-                    msg = dec(rec.data)
-                except Exception as e:  # noqa: BLE001 - any decoder failure is one bad message
-                    asm.count(f"undecodable:{ch.topic}")
-                    if asm.dropped[f"undecodable:{ch.topic}"] == 1:
-                        asm.warn(
-                            f"{ch.topic}: message at t_ns={rec.log_time} failed to decode ({e}); skipped"
-                        )
-                    return
-                dispatch(asm, handler, role, cam, msg, rec.log_time, ch.topic)
+            elif op == ms.OP_HEADER:
+                header_profile = rec.profile
+            elif op in (ms.OP_DATA_END, ms.OP_FOOTER):
+                complete = True
 
         problems: list[str] = []
         bad_crc = 0
+        offset = 8
         try:
-            for rec in reader.records:
-                here = f.tell()
-                if isinstance(rec, Chunk):
-                    try:
-                        inner = breakup_chunk(rec, validate_crc=True)
-                    except CRCValidationError:
+            for item in ms.scan(f, size):
+                op = item[0]
+                if op == ms.OP_MESSAGE:
+                    message(item[1], item[2], item[3])
+                elif op == ms.OP_CHUNK:
+                    err, offset = item[1], item[2]
+                    if err.crc:
                         problems.append(
-                            f"chunk ending at byte offset {here} has a bad CRC; its messages were skipped"
+                            f"chunk ending at byte offset {offset} has a bad CRC; its messages were skipped"
                         )
-                        bad_crc += 1
-                        offset = here
-                        continue
-                    except McapError as e:
-                        problems.append(f"chunk ending at byte offset {here} unreadable ({e}); skipped")
-                        bad_crc += 1
-                        offset = here
-                        continue
-                    for r in inner:
-                        handle(r)
+                    else:
+                        problems.append(f"chunk ending at byte offset {offset} unreadable ({err}); skipped")
+                    bad_crc += 1
                 else:
-                    handle(rec)
-                    if isinstance(rec, (Footer, DataEnd)):
-                        complete = True
-                offset = here
-        except (McapError, EOFError, ValueError, OSError, IndexError) as e:
-            # StreamReader fails on the first incomplete record: keep what came before
+                    record(op, item[1])
+        except ms.TruncatedRecord as e:
+            # the file ends inside a record: keep what came before
             reason = "truncated" if not complete else "damaged after the data section"
             problems.append(
-                f"{reason} at byte offset {offset} of {size} ({type(e).__name__}); recovered {n_messages} messages"
+                f"{reason} at byte offset {e.offset} of {size} ({e.detail}); recovered {n_messages} messages"
+            )
+        except (McapError, EOFError, ValueError, OSError, IndexError, struct.error) as e:
+            # a malformed top-level record (its length fits in the file, its fields do not)
+            problems.append(
+                f"unreadable at byte offset {f.tell()} of {size} ({type(e).__name__}: {e}); "
+                f"recovered {n_messages} messages"
             )
         except Exception as e:
-            problems.append(f"unreadable at byte offset {offset} of {size} ({type(e).__name__}: {e})")
+            problems.append(f"unreadable at byte offset {f.tell()} of {size} ({type(e).__name__}: {e})")
 
         if asm is None:
             detail = "; ".join(problems) if problems else "no messages"

@@ -98,10 +98,34 @@ _TURN = {2: int(TurnIndicator.LEFT), 3: int(TurnIndicator.RIGHT)}
 _MISSING = object()
 
 
+# (message class, attribute name) -> whether _pb_lacks; bounded by the message types and field
+# names a recording uses
+_PB_LACKS: dict[tuple[type, str], bool] = {}
+
+
+def _pb_lacks(tp: type, name: str) -> bool:
+    """True when ``tp`` is a protobuf message class with neither a field nor a class attribute
+    ``name``: no instance can have it (protobuf messages take no other attributes). Lets field
+    access skip the failed ``getattr``, which raises inside and costs ~20x a hit."""
+    key = (tp, name)
+    lacks = _PB_LACKS.get(key)
+    if lacks is None:
+        fields = getattr(getattr(tp, "DESCRIPTOR", None), "fields_by_name", None)
+        lacks = _PB_LACKS[key] = fields is not None and name not in fields and not hasattr(tp, name)
+    return lacks
+
+
+def _get(obj: Any, name: str) -> Any:
+    """``getattr(obj, name, _MISSING)``."""
+    if _pb_lacks(type(obj), name):
+        return _MISSING
+    return getattr(obj, name, _MISSING)
+
+
 def fget(msg: Any, name: str, default: Any = _MISSING) -> Any:
     """``msg.name`` for rosbags/genpy/protobuf objects and dicts, falling back to the upper-case
     spelling (ROS 1 ``K``/``D``/``P``) and then to ``default``."""
-    v = getattr(msg, name, _MISSING)
+    v = _get(msg, name)
     if v is not _MISSING:
         return v
     if isinstance(msg, dict):
@@ -109,10 +133,9 @@ def fget(msg: Any, name: str, default: Any = _MISSING) -> Any:
             if k in msg:
                 return msg[k]
     else:
-        for k in (name, name.upper()):
-            v = getattr(msg, k, _MISSING)
-            if v is not _MISSING:
-                return v
+        v = _get(msg, name.upper())
+        if v is not _MISSING:
+            return v
     if default is _MISSING:
         raise AttributeError(f"message {type(msg).__name__} has no field {name!r}")
     return default
@@ -123,10 +146,10 @@ def stamp_ns(stamp: Any) -> int:
     if stamp is None:
         return 0
     for s_name, n_name in (("sec", "nanosec"), ("seconds", "nanos"), ("secs", "nsecs"), ("sec", "nsec")):
-        s = getattr(stamp, s_name, None)
-        if s is not None:
-            n = getattr(stamp, n_name, None)
-            if n is not None:
+        s = _get(stamp, s_name)
+        if s is not _MISSING and s is not None:
+            n = _get(stamp, n_name)
+            if n is not _MISSING and n is not None:
                 return int(s) * 1_000_000_000 + int(n)
     return 0
 
@@ -135,12 +158,13 @@ def header_stamp(msg: Any) -> int:
     """The message's own time: ``header.stamp``, else ``stamp`` / ``timestamp`` (0 when none)."""
     if isinstance(msg, dict):
         return 0
-    hdr = getattr(msg, "header", None)
-    if hdr is not None:
-        return stamp_ns(getattr(hdr, "stamp", None))
+    hdr = _get(msg, "header")
+    if hdr is not _MISSING and hdr is not None:
+        st = _get(hdr, "stamp")
+        return stamp_ns(None if st is _MISSING else st)
     for name in ("timestamp", "stamp"):
-        st = getattr(msg, name, None)
-        if st is not None:
+        st = _get(msg, name)
+        if st is not _MISSING and st is not None:
             return stamp_ns(st)
     return 0
 
@@ -162,6 +186,11 @@ def _yaw(q_wxyz: np.ndarray) -> float:
     """Heading of a quaternion (NaN for a non-finite or zero one, so the pose is dropped)."""
     # plain floats: numpy scalar arithmetic costs ~10x more per call, and this runs per pose
     w, x, y, z = (float(v) for v in q_wxyz)
+    return _yaw4(w, x, y, z)
+
+
+def _yaw4(w: float, x: float, y: float, z: float) -> float:
+    """:func:`_yaw` of the quaternion ``(w, x, y, z)`` given as plain floats."""
     n = w * w + x * x + y * y + z * z
     if not math.isfinite(n) or n == 0:
         return float("nan")
@@ -226,10 +255,16 @@ def image_size(data: bytes, fmt: str) -> tuple[int, int]:
 def _jpeg_header_ok(data: bytes) -> bool:
     """SOI, then marker segments each starting with 0xFF and fitting in the data, a SOF with a
     non-zero width and height, and SOS (where the header ends). Reads the header only."""
+    return _jpeg_header_end(data) > 0
+
+
+def _jpeg_header_end(data: bytes) -> int:
+    """Where the SOS segment of a well-formed JPEG header ends (see :func:`_jpeg_header_ok`);
+    0 when the header is not well formed. Only ``data[:end]`` decides the result."""
     n, i, sof = len(data), 2, False
     for _ in range(64):  # a JPEG header has a handful of segments
         if i + 4 > n or data[i] != 0xFF:
-            return False
+            return 0
         marker = data[i + 1]
         if marker == 0xFF:  # fill byte
             i += 1
@@ -239,18 +274,18 @@ def _jpeg_header_ok(data: bytes) -> bool:
             continue
         seg = (data[i + 2] << 8) | data[i + 3]
         if seg < 2 or i + 2 + seg > n:
-            return False
+            return 0
         if marker == 0xDA:
-            return sof
+            return i + 2 + seg if sof else 0
         if marker in _SOF_MARKERS:
             if seg < 8:
-                return False
+                return 0
             h, w = (data[i + 5] << 8) | data[i + 6], (data[i + 7] << 8) | data[i + 8]
             if h == 0 or w == 0:
-                return False
+                return 0
             sof = True
         i += 2 + seg
-    return False
+    return 0
 
 
 def image_structure_ok(data: bytes, fmt: str) -> bool:
@@ -329,6 +364,10 @@ class LogAssembler:
         self.images: Counter[str] = Counter()
         self.image_span: dict[str, tuple[int, int]] = {}
         self._verified: Counter[str] = Counter()
+        # per camera, the JPEG header (SOI up to the end of SOS) of the last image whose
+        # structure checked out: an encoder repeats it byte for byte, and an image starting
+        # with the same bytes has the same, valid header structure (see _jpeg_header_end)
+        self._jpeg_header: dict[str, bytes] = {}
         # agents: id -> list of (t, x, y, z, yaw, vx, vy, l, w, h, type); frame per observation
         # agents: id -> (times, 11 doubles per observation: x, y, z, yaw, vx, vy, l, w, h, type,
         # in_ego), compact arrays rather than tuples of floats (~100 instead of ~400 bytes each),
@@ -439,7 +478,13 @@ class LogAssembler:
             return
         if self.cameras and camera not in self.cameras:
             return
-        ok = image_structure_ok(data, fmt)
+        hdr = self._jpeg_header.get(camera) if fmt == "jpeg" else None
+        if hdr is not None and data.startswith(hdr):
+            ok = b"\xff\xd9" in data[-64:]  # the rest of image_structure_ok's JPEG check
+        else:
+            ok = image_structure_ok(data, fmt)
+            if ok and fmt == "jpeg":
+                self._jpeg_header[camera] = data[: _jpeg_header_end(data)]
         full = (
             self.verify_images == "all"
             or not ok
@@ -472,27 +517,41 @@ class LogAssembler:
         """``rows``: id, type (AgentType), x, y, z, yaw, length, width, height and optional world
         velocity vx, vy (None: estimated from positions). ``frame``: world or ego frame."""
         self.agent_times.append(t_ns)
-        in_ego = frame.lstrip("/") in self.profile.ego_frames
+        in_ego = 1.0 if frame.lstrip("/") in self.profile.ego_frames else 0.0
+        t = int(t_ns)
+        isfinite, nan, obs = math.isfinite, math.nan, self.agent_obs
         for r in rows:
-            if not all(math.isfinite(float(r[k])) for k in ("x", "y", "z", "yaw")):
+            # read in this order, stopping at the first non-finite value (runs per object)
+            x = float(r["x"])
+            y = z = yaw = nan
+            if isfinite(x):
+                y = float(r["y"])
+                if isfinite(y):
+                    z = float(r["z"])
+                    if isfinite(z):
+                        yaw = float(r["yaw"])
+            if not isfinite(yaw):  # finite only when x, y and z are
                 self.count("agent_pose_nonfinite")
                 continue
             vx, vy = r.get("vx"), r.get("vy")
-            times, cols = self.agent_obs.setdefault(str(r["id"]), (array("q"), array("d")))
-            times.append(int(t_ns))
-            cols.extend(
+            aid = str(r["id"])
+            track = obs.get(aid)
+            if track is None:
+                track = obs[aid] = (array("q"), array("d"))
+            track[0].append(t)
+            track[1].extend(
                 (
-                    float(r["x"]),
-                    float(r["y"]),
-                    float(r["z"]),
-                    float(r["yaw"]),
-                    float("nan") if vx is None else float(vx),
-                    float("nan") if vy is None else float(vy),
+                    x,
+                    y,
+                    z,
+                    yaw,
+                    nan if vx is None else float(vx),
+                    nan if vy is None else float(vy),
                     float(r["length"]),
                     float(r["width"]),
                     float(r["height"]),
                     float(int(r["type"])),
-                    1.0 if in_ego else 0.0,
+                    in_ego,
                 )
             )
 
@@ -628,29 +687,30 @@ class LogAssembler:
         for i, aid in enumerate(ids):
             o_t, o_v = self.agent_obs[aid]
             vals = np.frombuffer(o_v, np.float64).reshape(-1, 11)
-            obs = [
-                (int(t), *row[:9], int(row[9]), bool(row[10]))
-                for t, row in zip(o_t, vals.tolist(), strict=True)
-            ]
-            types[i] = Counter(o[10] for o in obs).most_common(1)[0][0]
-            dims[i] = np.median(np.array([o[7:10] for o in obs]), axis=0)
-            for o in obs:
-                j = int(np.searchsorted(times, o[0]))
-                x, y, z, yaw, vx, vy = o[1:7]
-                if o[11]:  # ego frame -> world through the ego pose at that time
-                    ex, ey = (
-                        _sample(ego.t_ns, ego.x_m, np.array([o[0]]))[0],
-                        _sample(ego.t_ns, ego.y_m, np.array([o[0]]))[0],
-                    )
-                    eyaw = _sample(ego.t_ns, np.unwrap(ego.yaw_rad), np.array([o[0]]))[0]
-                    c, s = np.cos(eyaw), np.sin(eyaw)
-                    x, y = ex + c * x - s * y, ey + s * x + c * y
-                    vx, vy = c * vx - s * vy, s * vx + c * vy
-                    yaw = yaw + eyaw
-                arrs["x"][i, j], arrs["y"][i, j], arrs["z"][i, j] = x, y, z
-                arrs["yaw"][i, j] = float(wrap_angle(yaw))
-                arrs["vx"][i, j], arrs["vy"][i, j] = vx, vy
-                valid[i, j] = True
+            types[i] = Counter(vals[:, 9].astype(np.int64).tolist()).most_common(1)[0][0]
+            dims[i] = np.median(vals[:, 6:9], axis=0)
+            ot = np.frombuffer(o_t, np.int64)
+            js = np.searchsorted(times, ot)
+            cols = vals[:, :6].copy()  # x, y, z, yaw, vx, vy
+            for k in np.flatnonzero(vals[:, 10] != 0.0).tolist():
+                # ego frame -> world through the ego pose at that time (scalar maths, one per
+                # observation, as these are rare)
+                t1 = np.array([int(ot[k])])
+                ex, ey = _sample(ego.t_ns, ego.x_m, t1)[0], _sample(ego.t_ns, ego.y_m, t1)[0]
+                eyaw = _sample(ego.t_ns, np.unwrap(ego.yaw_rad), t1)[0]
+                x, y, _, yaw, vx, vy = cols[k].tolist()
+                c, s_ = np.cos(eyaw), np.sin(eyaw)
+                cols[k, 0], cols[k, 1] = ex + c * x - s_ * y, ey + s_ * x + c * y
+                cols[k, 4], cols[k, 5] = c * vx - s_ * vy, s_ * vx + c * vy
+                cols[k, 3] = yaw + eyaw
+            cols[:, 3] = wrap_angle(cols[:, 3])
+            if len(js) > 1 and not np.all(np.diff(js) > 0):
+                # two observations at one time: the later one wins (as a sequential fill would)
+                last = len(js) - 1 - np.unique(js[::-1], return_index=True)[1]
+                js, cols = js[last], cols[last]
+            for c_i, f in enumerate(("x", "y", "z", "yaw", "vx", "vy")):
+                arrs[f][i, js] = cols[:, c_i]
+            valid[i, js] = True
             # velocities not in the source: central differences over the valid observations
             miss = valid[i] & ~(np.isfinite(arrs["vx"][i]) & np.isfinite(arrs["vy"][i]))
             if miss.any():
@@ -973,9 +1033,13 @@ def _t(msg: Any, log_t: int) -> int:
 def _h_compressed_image(asm: LogAssembler, role: str, cam: str | None, msg: Any, log_t: int) -> None:
     if role != "camera_image":
         return
-    camera = cam or header_frame(msg) or "camera"
+    frame = header_frame(msg)
     asm.on_image(
-        camera, _t(msg, log_t), _bytes(fget(msg, "data")), str(fget(msg, "format", "")), header_frame(msg)
+        cam or frame or "camera",
+        _t(msg, log_t),
+        _bytes(fget(msg, "data")),
+        str(fget(msg, "format", "")),
+        frame,
     )
 
 
@@ -1144,22 +1208,32 @@ def _h_scene_update(asm: LogAssembler, role: str, cam: str | None, msg: Any, log
             asm.count("scene_entity_without_cube")
             continue
         cube = e.cubes[0]
-        meta = _meta_dict(e.metadata)
         frame = e.frame_id or frame
-        category = meta.get("category") or (e.metadata[0].value if e.metadata else "")
-        vx, vy = meta.get("vx_mps"), meta.get("vy_mps")
-        x, y, z = _xyz(cube.pose.position)
+        # the three metadata keys read here, the last of a repeated key winning (as in a dict)
+        md = e.metadata
+        category = vx = vy = None
+        for kv in md:
+            key = str(kv.key)
+            if key == "category":
+                category = str(kv.value)
+            elif key == "vx_mps":
+                vx = str(kv.value)
+            elif key == "vy_mps":
+                vy = str(kv.value)
+        category = category or (md[0].value if md else "")
+        pose, size = cube.pose, cube.size
+        p, q = pose.position, pose.orientation
         rows.append(
             {
                 "id": e.id,
                 "type": _parse_type(category) if category else AgentType.UNKNOWN,
-                "x": x,
-                "y": y,
-                "z": z,
-                "yaw": _yaw(_quat_wxyz(cube.pose.orientation)),
-                "length": cube.size.x,
-                "width": cube.size.y,
-                "height": cube.size.z,
+                "x": float(p.x),
+                "y": float(p.y),
+                "z": float(p.z),
+                "yaw": _yaw4(float(q.w), float(q.x), float(q.y), float(q.z)),
+                "length": size.x,
+                "width": size.y,
+                "height": size.z,
                 "vx": float(vx) if vx is not None else None,
                 "vy": float(vy) if vy is not None else None,
             }
@@ -1341,6 +1415,13 @@ def handler_for(msgtype: str, json_encoded: bool = False) -> Handler | None:
     return HANDLERS.get(normalize_type(msgtype))
 
 
+def needs_decode(asm: LogAssembler, handler: Handler, camera: str | None) -> bool:
+    """False when a message on this route would be ignored unread, so decoding it can be skipped:
+    camera info of a camera whose intrinsics are already taken (recorders repeat it with every
+    image; the first one is kept)."""
+    return not (handler is _h_camera_info and camera is not None and camera in asm.cam_info)
+
+
 def dispatch(
     asm: LogAssembler, handler: Handler, role: str, camera: str | None, msg: Any, log_t: int, topic: str
 ) -> None:
@@ -1364,6 +1445,7 @@ __all__ = [
     "image_format",
     "image_size",
     "infer_connectivity",
+    "needs_decode",
     "sanitize_log_id",
     "stamp_ns",
 ]

@@ -18,7 +18,7 @@ from typing import Any
 from drivecore.errors import SourceError
 from drivecore.ingest.profiles import Profile, builtin_profiles, load_profile
 from drivecore.ingest.registry import IngestOptions, IngestReport, register_source
-from drivecore.ingest.ros_common import LogAssembler, dispatch, handler_for
+from drivecore.ingest.ros_common import LogAssembler, dispatch, handler_for, needs_decode
 from drivecore.store import SceneStore
 
 logger = logging.getLogger(__name__)
@@ -150,6 +150,8 @@ def _ingest_open(
         if wanted:
             for conn, t_ns, raw in reader.messages(connections=wanted):
                 handler, role, cam = routes[id(conn)]
+                if not needs_decode(asm, handler, cam):
+                    continue
                 try:
                     msg = reader.deserialize(raw, conn.msgtype)
                 except Exception as e:  # noqa: BLE001 - one undecodable message / topic

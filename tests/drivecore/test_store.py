@@ -217,3 +217,43 @@ def test_image_index_memory_does_not_hold_per_image_objects(tmp_path: Path) -> N
     tracemalloc.stop()
     w.abort()
     assert grown / 10_000 < 160, grown / 10_000
+
+
+def test_image_file_synced_before_the_manifest_and_sync_errors_raised(tmp_path: Path, monkeypatch) -> None:
+    """images.bin is fsynced (beside the table writes) before the manifest is written; a failing
+    fsync fails the write and leaves no complete log."""
+    import drivecore.store as store_mod
+
+    log = _log_with_images()
+    events: list[str] = []
+    real_fsync = os.fsync
+
+    def fsync(fd: int) -> None:
+        name = (
+            os.path.basename(os.readlink(f"/proc/self/fd/{fd}")) if os.path.exists("/proc/self/fd") else "?"
+        )
+        events.append(f"fsync:{name}")
+        real_fsync(fd)
+
+    real_json = store_mod.atomic_write_json
+
+    def write_json(path, obj):  # type: ignore[no-untyped-def]
+        events.append(f"json:{Path(path).name}")
+        return real_json(path, obj)
+
+    monkeypatch.setattr(store_mod.os, "fsync", fsync)
+    monkeypatch.setattr(store_mod, "atomic_write_json", write_json)
+    SceneStore(tmp_path / "ok").write(log)
+    if events[0] != "fsync:?":
+        assert events.index("fsync:images.bin") < events.index("json:manifest.json")
+
+    def failing(fd: int) -> None:
+        raise OSError(5, "simulated I/O error")
+
+    monkeypatch.setattr(store_mod.os, "fsync", failing)
+    store = SceneStore(tmp_path / "bad")
+    w = store.writer(log.log_id)
+    with pytest.raises(OSError, match="simulated"):
+        w.finish(log)
+    w.abort()
+    assert store.log_ids() == [] and store.incomplete() == []
