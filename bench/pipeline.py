@@ -4,12 +4,21 @@
     .venv/bin/python bench/pipeline.py [--quick] [key=value overrides...]
 
 ``--quick`` shrinks the town (3 logs of 12 s, small images) so a run takes a minute or two.
+
+Each run happens in a fresh interpreter (as ``vlmp run`` does), timed around ``run(cfg)``: no
+run inherits another's imports (torch imported by the 1-worker run's training) or warm processes
+(the 2-worker run's training forkserver), so the 1-worker baseline and the parallel runs start
+alike. (Before, the three ran in one process; the workload is unchanged.) The 1-minute
+load average before each run is recorded: other work on the machine inflates parallel runs most.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import shutil
+import subprocess
 import sys
 import tempfile
 import time
@@ -65,7 +74,23 @@ def one(label: str, workers: int, executor: str, overrides: list[str], root: Pat
     }
 
 
+def fresh(label: str, workers: int, executor: str, overrides: list[str], root: Path) -> dict:
+    """:func:`one` in a new interpreter; its row plus the load average before it started."""
+    load = os.getloadavg()[0]
+    cmd = [sys.executable, __file__, "--one", label, str(workers), executor, str(root), *overrides]
+    p = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    if p.returncode != 0:
+        raise SystemExit(f"{label} failed:\n{p.stdout[-2000:]}\n{p.stderr[-3000:]}")
+    row = json.loads(p.stdout.strip().splitlines()[-1])
+    row["load_1m"] = round(load, 2)
+    return row
+
+
 def main() -> None:
+    if len(sys.argv) > 1 and sys.argv[1] == "--one":
+        label, workers, executor, root = sys.argv[2:6]
+        print(json.dumps(one(label, int(workers), executor, sys.argv[6:], Path(root))))
+        return
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("overrides", nargs="*")
@@ -73,14 +98,14 @@ def main() -> None:
     overrides = (QUICK if a.quick else []) + list(a.overrides)
     root = Path(tempfile.mkdtemp(prefix="bench-pipeline-"))
     try:
-        rows = [one("local-1", 1, "local", overrides, root), one("local-2", 2, "local", overrides, root)]
+        rows = [fresh("local-1", 1, "local", overrides, root), fresh("local-2", 2, "local", overrides, root)]
         try:
             import ray  # noqa: F401
 
-            rows.append(one("ray-2", 2, "ray", overrides, root))
+            rows.append(fresh("ray-2", 2, "ray", overrides, root))
         except ImportError:
             print("ray not installed: skipping the Ray run")
-        print(table(rows, ["run", "workers", "executor", "wall_s", "samples", "samples_per_s"]))
+        print(table(rows, ["run", "workers", "executor", "wall_s", "samples", "samples_per_s", "load_1m"]))
         names = list(rows[0]["stages"])
         print()
         print(

@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import multiprocessing as mp
+import threading
 import time
 import traceback
 from collections.abc import Callable, Sequence
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any
 
@@ -41,7 +43,13 @@ def _run_with_retries(fn: Callable[[Any], Any], item: Any, retries: int) -> Task
 
 
 class LocalExecutor:
-    """A process pool with ``workers`` processes (``workers=1`` runs in-process)."""
+    """A process pool with ``workers`` processes (``workers=1`` runs in-process).
+
+    The pool is started on the first parallel ``map`` and kept warm for the next ones (one run's
+    stages share it), so the per-stage cost of starting interpreters and importing the products
+    in every worker is paid once per run; :meth:`shutdown` ends it. Tasks are pure functions of
+    their item, so a reused worker gives the same results as a fresh one. A pool broken by a
+    worker that died is replaced on the next ``map``."""
 
     name = "local"
 
@@ -50,6 +58,18 @@ class LocalExecutor:
             raise ConfigError("--workers must be >= 1")
         self.workers = workers
         self.retries = retries
+        self._pool: cf.ProcessPoolExecutor | None = None
+        self._lock = threading.Lock()
+
+    def _get_pool(self, fresh: bool = False) -> cf.ProcessPoolExecutor:
+        with self._lock:
+            if fresh and self._pool is not None:
+                self._pool.shutdown(wait=False, cancel_futures=True)
+                self._pool = None
+            if self._pool is None:
+                ctx = mp.get_context("spawn")  # spawn: no inherited locks/threads (torch, rich) in workers
+                self._pool = cf.ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx)
+            return self._pool
 
     def map(
         self,
@@ -66,19 +86,28 @@ class LocalExecutor:
                 out.append(o)
             return out
         results: list[TaskOutcome | None] = [None] * len(items)
-        ctx = mp.get_context("spawn")  # spawn: no inherited locks/threads (torch, rich) in workers
-        with cf.ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx) as pool:
+        pool = self._get_pool()
+        try:
             futs = {pool.submit(_run_with_retries, fn, it, self.retries): i for i, it in enumerate(items)}
-            for fut in cf.as_completed(futs):
-                i = futs[fut]
-                try:
-                    o = fut.result()
-                except Exception as e:  # the worker process itself died
-                    o = TaskOutcome(items[i], False, None, f"worker died: {type(e).__name__}: {e}", 1)
-                results[i] = o
-                if on_done:
-                    on_done(o)
+        except BrokenProcessPool:  # a worker of an earlier map died: start a new pool
+            pool = self._get_pool(fresh=True)
+            futs = {pool.submit(_run_with_retries, fn, it, self.retries): i for i, it in enumerate(items)}
+        for fut in cf.as_completed(futs):
+            i = futs[fut]
+            try:
+                o = fut.result()
+            except Exception as e:  # the worker process itself died
+                o = TaskOutcome(items[i], False, None, f"worker died: {type(e).__name__}: {e}", 1)
+            results[i] = o
+            if on_done:
+                on_done(o)
         return [r for r in results if r is not None]
+
+    def shutdown(self) -> None:
+        with self._lock:
+            if self._pool is not None:
+                self._pool.shutdown(wait=True)
+                self._pool = None
 
 
 class RayExecutor:

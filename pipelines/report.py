@@ -5,10 +5,13 @@ Only presentation: every number comes from a manifest, a dataset row or a stage 
 
 from __future__ import annotations
 
+import hashlib
 import html
+import io
 import json
 import textwrap
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -27,11 +30,30 @@ def _plt() -> Any:
     return plt
 
 
-def _bar(
-    path: Path, title: str, data: dict[str, float], xlabel: str = "", rotate: bool = True
-) -> Path | None:
-    if not data:
-        return None
+def preload_plotting() -> None:
+    """Import matplotlib (with the Agg backend) now, e.g. while training leaves a core idle, so
+    that the report does not pay for it; it has no other effect."""
+    _plt()
+
+
+# PNG bytes of figures rendered ahead of the report (:func:`render_dataset_figures`), by a key of
+# everything the figure is drawn from; the report takes them instead of drawing them again
+_AHEAD: dict[str, bytes] = {}
+
+
+def _emit(path: Path, key: str, render: Callable[[], bytes], ahead: dict[str, bytes] | None) -> Path:
+    """Write the figure ``path``: the bytes rendered ahead under ``key`` if any, else render
+    now. With ``ahead`` given, render into it instead and write nothing."""
+    if ahead is not None:
+        if key not in ahead:
+            ahead[key] = render()
+        return path
+    png = _AHEAD.pop(key, None)
+    path.write_bytes(png if png is not None else render())
+    return path
+
+
+def _bar_png(title: str, data: dict[str, float], xlabel: str, rotate: bool) -> bytes:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(7, 3.2), dpi=90)
     keys = list(data)
@@ -41,10 +63,25 @@ def _bar(
     ax.set_title(title, fontsize=10)
     ax.set_xlabel(xlabel)
     fig.tight_layout()
+    buf = io.BytesIO()
     # fixed metadata so the PNG bytes do not depend on the time of the run
-    fig.savefig(path, metadata={"Software": None})
+    fig.savefig(buf, format="png", metadata={"Software": None})
     plt.close(fig)
-    return path
+    return buf.getvalue()
+
+
+def _bar(
+    path: Path,
+    title: str,
+    data: dict[str, float],
+    xlabel: str = "",
+    rotate: bool = True,
+    ahead: dict[str, bytes] | None = None,
+) -> Path | None:
+    if not data:
+        return None
+    key = json.dumps(["bar", path.name, title, list(data.items()), xlabel, rotate])
+    return _emit(path, key, lambda: _bar_png(title, data, xlabel, rotate), ahead)
 
 
 def _rows(ds_dir: Path, limit: int = 5000) -> list[dict[str, Any]]:
@@ -65,14 +102,25 @@ def _rows(ds_dir: Path, limit: int = 5000) -> list[dict[str, Any]]:
     return out
 
 
-def _montage(path: Path, ds_dir: Path, rows: list[dict[str, Any]], k: int = 3) -> Path | None:
+def _montage(path: Path, ds_dir: Path, k: int = 3, ahead: dict[str, bytes] | None = None) -> Path | None:
+    """A few samples' camera images with their QA (of the first 200 rows): drawn from the
+    dataset alone, so keyed by its manifest."""
+    manifest = hashlib.sha256((ds_dir / "manifest.json").read_bytes()).hexdigest()
+    key = json.dumps(["montage", path.name, str(ds_dir), manifest, k])
+    if ahead is None and key in _AHEAD:  # rendered ahead: no need to read the rows again
+        path.write_bytes(_AHEAD.pop(key))
+        return path
+    picks = [r for r in _rows(ds_dir, 200) if r.get("image_ids")][:k]
+    if not picks:
+        return None
+    return _emit(path, key, lambda: _montage_png(ds_dir, picks), ahead)
+
+
+def _montage_png(ds_dir: Path, picks: list[dict[str, Any]]) -> bytes:
     import cv2
 
     from drivecore.shards import open_dataset
 
-    picks = [r for r in rows if r.get("image_ids")][:k]
-    if not picks:
-        return None
     ds = open_dataset(ds_dir, split=picks[0]["split"], verify=False)
     blocks = []
     for r in picks:
@@ -96,14 +144,116 @@ def _montage(path: Path, ds_dir: Path, rows: list[dict[str, Any]], k: int = 3) -
         blocks.append(np.vstack([grid, pad]))
     width = max(b.shape[1] for b in blocks)
     blocks = [np.pad(b, ((0, 6), (0, width - b.shape[1]), (0, 0)), constant_values=255) for b in blocks]
-    cv2.imwrite(str(path), np.vstack(blocks))
-    return path
+    ok, png = cv2.imencode(".png", np.vstack(blocks))
+    if not ok:
+        raise RuntimeError("PNG encoding of the montage failed")
+    return png.tobytes()
+
+
+def _dataset_sections(
+    folder: Path, st: Any, datasets: dict[str, Path], ahead: dict[str, bytes] | None = None
+) -> tuple[list[str], list[tuple[str, Path]]]:
+    """The report's "Datasets" Markdown and figures: drawn from the datasets alone (manifests,
+    rows, cards), not from the run's timings or training."""
+    from drivecore.shards import read_manifest
+
+    md: list[str] = []
+    figs: list[tuple[str, Path]] = []
+    for name, ds in sorted(datasets.items()):
+        m = read_manifest(ds)
+        c = m["counts"]
+        md.append(f"### {name} ({m['version']})")
+        md.append("")
+        md.append(
+            f"- samples per split: {json.dumps(c['samples'])}; logs per split: {json.dumps(c['logs'])}; images: {c['images']}"
+        )
+        card = Path(st.cfg.cards_root) / m["name"] / f"{m['version']}.md"
+        md.append(f"- data card: [{card}]({Path(card).resolve()}) and `{ds / 'README.md'}`")
+        for col, per_split in c.get("by", {}).items():
+            total: Counter[str] = Counter()
+            for vals in per_split.values():
+                total.update({str(k): int(v) for k, v in vals.items()})
+            if total:
+                md.append(f"- by {col}: " + ", ".join(f"{k}={v}" for k, v in sorted(total.items())))
+                f = _bar(
+                    folder / f"{name}_{col}.png",
+                    f"{name}: samples by {col}",
+                    dict(sorted(total.items())),
+                    ahead=ahead,
+                )
+                if f:
+                    figs.append((f"{name} by {col}", f))
+        stats = m.get("card", {}).get("statistics", {})
+        hist = stats.get("complexity_histogram")
+        if hist:
+            f = _bar(
+                folder / f"{name}_complexity.png",
+                f"{name}: complexity grades",
+                {str(k): v for k, v in hist.items()},
+                rotate=False,
+                ahead=ahead,
+            )
+            if f:
+                figs.append((f"{name} complexity histogram", f))
+            md.append(f"- complexity histogram: {json.dumps(hist)}")
+        if name == "drivevqa":
+            dist = stats.get("distributions", {})
+            for key in ("meta_action", "choice_answers"):
+                if dist.get(key):
+                    f = _bar(
+                        folder / f"drivevqa_{key}.png",
+                        f"DriveVQA {key.replace('_', ' ')}",
+                        dist[key],
+                        ahead=ahead,
+                    )
+                    if f:
+                        figs.append((f"DriveVQA {key}", f))
+            prior = stats.get("text_only_prior_baseline", {})
+            if prior:
+                md.append(
+                    f"- text-only prior baseline accuracy (held-out): {prior.get('overall_accuracy')} over {prior.get('n')} rows"
+                )
+            f = _montage(folder / "drivevqa_montage.png", ds, ahead=ahead)
+            if f:
+                figs.append(("A few DriveVQA samples", f))
+        if name == "reasoningvqa":
+            ann = stats.get("Annotation", {})
+            agree = stats.get("Agreement with the logged ego (verification)", {})
+            planned = ann.get("samples planned") or 0
+            rejected = ann.get("rejected (schema, after one re-prompt)", 0)
+            failed = ann.get("failed (transport, after retries)", 0)
+            if planned:
+                md.append(
+                    f"- backend {ann.get('backend')}: {ann.get('accepted replies')} of {planned} accepted; "
+                    f"reject rate {rejected / planned:.1%}, failure rate {failed / planned:.1%}"
+                )
+            if agree:
+                md.append(f"- consistency with what the ego did: {json.dumps(agree)}")
+                rates = {k: float(v) for k, v in agree.items() if isinstance(v, int | float)}
+                f = _bar(
+                    folder / "reasoningvqa_consistency.png",
+                    "ReasoningVQA: agreement with the log",
+                    rates,
+                    ahead=ahead,
+                )
+                if f:
+                    figs.append(("ReasoningVQA consistency", f))
+            reasons = stats.get("Reject and failure reasons", {})
+            if reasons:
+                md.append(f"- reject/failure reasons: {json.dumps(reasons)}")
+        md.append("")
+
+    return md, figs
+
+
+def render_dataset_figures(st: Any, datasets: dict[str, Path]) -> None:
+    """Render the dataset figures now (e.g. while training leaves a core idle); the report then
+    writes these bytes instead of drawing the same figures again. Nothing is written here."""
+    _dataset_sections(Path("."), st, datasets, ahead=_AHEAD)
 
 
 def write_report(folder: Path, st: Any, datasets: dict[str, Path]) -> dict[str, Path]:
     """Write ``report.md`` and ``report.html`` (and PNGs) into ``folder``."""
-    from drivecore.shards import read_manifest
-
     folder.mkdir(parents=True, exist_ok=True)
     md: list[str] = [f"# vlmp run report: preset `{st.cfg.name}`", ""]
     figs: list[tuple[str, Path]] = []
@@ -127,78 +277,9 @@ def write_report(folder: Path, st: Any, datasets: dict[str, Path]) -> dict[str, 
         figs.append(("Wall time per stage", f))
 
     md += ["## Datasets", ""]
-    for name, ds in sorted(datasets.items()):
-        m = read_manifest(ds)
-        c = m["counts"]
-        md.append(f"### {name} ({m['version']})")
-        md.append("")
-        md.append(
-            f"- samples per split: {json.dumps(c['samples'])}; logs per split: {json.dumps(c['logs'])}; images: {c['images']}"
-        )
-        card = Path(st.cfg.cards_root) / m["name"] / f"{m['version']}.md"
-        md.append(f"- data card: [{card}]({Path(card).resolve()}) and `{ds / 'README.md'}`")
-        for col, per_split in c.get("by", {}).items():
-            total: Counter[str] = Counter()
-            for vals in per_split.values():
-                total.update({str(k): int(v) for k, v in vals.items()})
-            if total:
-                md.append(f"- by {col}: " + ", ".join(f"{k}={v}" for k, v in sorted(total.items())))
-                f = _bar(
-                    folder / f"{name}_{col}.png", f"{name}: samples by {col}", dict(sorted(total.items()))
-                )
-                if f:
-                    figs.append((f"{name} by {col}", f))
-        stats = m.get("card", {}).get("statistics", {})
-        hist = stats.get("complexity_histogram")
-        if hist:
-            f = _bar(
-                folder / f"{name}_complexity.png",
-                f"{name}: complexity grades",
-                {str(k): v for k, v in hist.items()},
-                rotate=False,
-            )
-            if f:
-                figs.append((f"{name} complexity histogram", f))
-            md.append(f"- complexity histogram: {json.dumps(hist)}")
-        if name == "drivevqa":
-            dist = stats.get("distributions", {})
-            for key in ("meta_action", "choice_answers"):
-                if dist.get(key):
-                    f = _bar(folder / f"drivevqa_{key}.png", f"DriveVQA {key.replace('_', ' ')}", dist[key])
-                    if f:
-                        figs.append((f"DriveVQA {key}", f))
-            prior = stats.get("text_only_prior_baseline", {})
-            if prior:
-                md.append(
-                    f"- text-only prior baseline accuracy (held-out): {prior.get('overall_accuracy')} over {prior.get('n')} rows"
-                )
-            rows = _rows(ds, 200)
-            f = _montage(folder / "drivevqa_montage.png", ds, rows)
-            if f:
-                figs.append(("A few DriveVQA samples", f))
-        if name == "reasoningvqa":
-            ann = stats.get("Annotation", {})
-            agree = stats.get("Agreement with the logged ego (verification)", {})
-            planned = ann.get("samples planned") or 0
-            rejected = ann.get("rejected (schema, after one re-prompt)", 0)
-            failed = ann.get("failed (transport, after retries)", 0)
-            if planned:
-                md.append(
-                    f"- backend {ann.get('backend')}: {ann.get('accepted replies')} of {planned} accepted; "
-                    f"reject rate {rejected / planned:.1%}, failure rate {failed / planned:.1%}"
-                )
-            if agree:
-                md.append(f"- consistency with what the ego did: {json.dumps(agree)}")
-                rates = {k: float(v) for k, v in agree.items() if isinstance(v, int | float)}
-                f = _bar(
-                    folder / "reasoningvqa_consistency.png", "ReasoningVQA: agreement with the log", rates
-                )
-                if f:
-                    figs.append(("ReasoningVQA consistency", f))
-            reasons = stats.get("Reject and failure reasons", {})
-            if reasons:
-                md.append(f"- reject/failure reasons: {json.dumps(reasons)}")
-        md.append("")
+    dmd, dfigs = _dataset_sections(folder, st, datasets)
+    md += dmd
+    figs += dfigs
 
     train = st.results.get("train")
     if train:

@@ -9,9 +9,11 @@ Orchestration only: every stage calls the package that owns its logic, through t
 from __future__ import annotations
 
 import argparse
+import concurrent.futures as cf
 import json
 import logging
 import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -41,6 +43,8 @@ STAGE_ORDER = (
     "report",
 )
 CODE_VERSION = "pipeline-1"
+# stages before ``train``: when one of them has work to do, the training processes warm up
+WARMS_TRAINING = frozenset({"ingest", "samples", "caigate", "drivevqa", "reasoningvqa", "planner_cache"})
 
 
 @dataclass
@@ -51,6 +55,27 @@ class RunState:
     quiet: bool
     results: dict[str, StageResult] = field(default_factory=dict)
     failures: list[dict[str, str]] = field(default_factory=list)
+
+    @property
+    def parallel(self) -> bool:
+        """With ``workers >= 2`` independent stages run side by side and training uses two
+        processes; with one worker everything runs in this process, one stage after another."""
+        return self.cfg.workers >= 2
+
+    def warm_training(self) -> None:
+        """Start the training processes' forkserver in the background (torch imports while the
+        dataset stages leave a core idle), when this run will train in parallel."""
+        if self.parallel and self.cfg.train.enabled and self.cfg.datasets.planner_cache:
+            from pipelines.train_stage import start_training_processes
+
+            start_training_processes()
+
+    def in_stage_order(self) -> None:
+        """Results and failures in the pipeline's order, whatever order overlapping stages
+        finished in (the report lists them; a sequential run already has this order)."""
+        self.results = {k: self.results[k] for k in STAGE_ORDER if k in self.results}
+        rank = {k: i for i, k in enumerate(STAGE_ORDER)}
+        self.failures.sort(key=lambda f: rank.get(f["stage"], len(rank)))
 
     def mapper(self, stage: str) -> Callable[[Callable[[Any], Any], list[Any]], list[Any]]:
         """The per-log map for product builders: failures are recorded (the run goes on) and come
@@ -83,13 +108,25 @@ class RunState:
         return run
 
 
-def _with_progress(st: RunState, label: str, fn: Callable[[Any], Any], items: list[Any]) -> list[TaskOutcome]:
+def _with_progress(
+    st: RunState,
+    label: str,
+    fn: Callable[[Any], Any],
+    items: list[Any],
+    on_done: Callable[[TaskOutcome], None] | None = None,
+) -> list[TaskOutcome]:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     cols = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
     with Progress(*cols, disable=st.quiet) as bar:
         task = bar.add_task(label, total=len(items))
-        return st.executor.map(fn, items, on_done=lambda _o: bar.advance(task))
+
+        def done(o: TaskOutcome) -> None:
+            bar.advance(task)
+            if on_done:
+                on_done(o)
+
+        return st.executor.map(fn, items, on_done=done)
 
 
 def _describe(item: Any) -> str:
@@ -154,8 +191,11 @@ def _stage(
     n_before = len(st.failures)
 
     def wrapped(folder: Path) -> dict[str, Any]:
+        if name in WARMS_TRAINING:
+            st.warm_training()
         summary = body(folder)
-        summary["failures"] = st.failures[n_before:]  # kept, so a skipped rerun still reports them
+        # kept, so a skipped rerun still reports them; by name, as stages may run side by side
+        summary["failures"] = [f for f in st.failures[n_before:] if f["stage"] == name]
         return summary
 
     res = run_stage(
@@ -192,7 +232,15 @@ def stage_synth(st: RunState) -> StageResult:
 
         done = set(SceneStore(store).log_ids())
         items = [(synth_cfg, i, str(store)) for i in range(s.logs)]
-        outcomes = _with_progress(st, "synth: simulate + render", _synth_task, items)
+        finished = [0]
+
+        def on_done(_o: TaskOutcome) -> None:
+            # the last logs leave a worker idle: a core for the training processes' imports
+            finished[0] += 1
+            if len(items) - finished[0] < st.cfg.workers:
+                st.warm_training()
+
+        outcomes = _with_progress(st, "synth: simulate + render", _synth_task, items, on_done)
         failed = [o for o in outcomes if not o.ok]
         for o in failed:
             st.failures.append(
@@ -381,7 +429,12 @@ def stage_planner_cache(st: RunState, store: Path, upstream: str, labels: Path |
 
 
 def stage_train(
-    st: RunState, cache: Path, drivevqa: Path | None, reasoning: Path | None, upstream: list[str]
+    st: RunState,
+    cache: Path,
+    drivevqa: Path | None,
+    reasoning: Path | None,
+    upstream: list[str],
+    on_last_stage: Callable[[], None] | None = None,
 ) -> StageResult:
     from pipelines.train_stage import train_demo
 
@@ -399,6 +452,7 @@ def stage_train(
             batch_size=t.batch_size,
             seed=st.cfg.seed,
             workers=st.cfg.workers,
+            on_last_stage=on_last_stage,
         )
 
     return _stage(st, "train", upstream, asdict(t), body)
@@ -459,6 +513,11 @@ def run(cfg: PipelineConfig, force: Sequence[str] = (), quiet: bool = False) -> 
         )
     executor = create_executor(cfg.executor, cfg.workers, cfg.ray_address, cfg.retries)
     st = RunState(cfg, executor, set(force), quiet)
+    # with workers >= 2, stages that do not depend on each other overlap: ReasoningVQA (its own
+    # threads, in this process) beside DriveVQA and the planner cache (the worker pool); exports
+    # and cards beside training (its own processes). Every stage's inputs, hash and outputs are
+    # those of the sequential order, which one worker keeps.
+    side = cf.ThreadPoolExecutor(1, thread_name_prefix="vlmp-stage") if st.parallel else None
     try:
         src = stage_ingest(st) if cfg.ingest.sources else stage_synth(st)
         store = Path(src.summary["store"])
@@ -470,26 +529,62 @@ def run(cfg: PipelineConfig, force: Sequence[str] = (), quiet: bool = False) -> 
         if d.caigate:
             labels = Path(stage_caigate(st, store, up).summary["dataset"])
             datasets["caigate-labels"] = labels
-        if d.drivevqa:
-            datasets["drivevqa"] = Path(stage_drivevqa(st, store, up, labels).summary["dataset"])
+        rvqa: cf.Future[StageResult] | None = None
+        if d.reasoningvqa and side is not None:
+            rvqa = side.submit(stage_reasoningvqa, st, store, up, labels)
+        dv = stage_drivevqa(st, store, up, labels) if d.drivevqa else None
+        if rvqa is None and d.reasoningvqa:
+            rvqa_res = stage_reasoningvqa(st, store, up, labels)
+        cache = stage_planner_cache(st, store, up, labels) if d.planner_cache else None
+        if rvqa is not None:
+            rvqa_res = rvqa.result()
+        # the sequential order of the datasets, whichever finished first
+        if dv is not None:
+            datasets["drivevqa"] = Path(dv.summary["dataset"])
         if d.reasoningvqa:
-            datasets["reasoningvqa"] = Path(stage_reasoningvqa(st, store, up, labels).summary["dataset"])
-        if d.planner_cache:
-            datasets["planner-cache"] = Path(stage_planner_cache(st, store, up, labels).summary["dataset"])
+            datasets["reasoningvqa"] = Path(rvqa_res.summary["dataset"])
+        if cache is not None:
+            datasets["planner-cache"] = Path(cache.summary["dataset"])
+        st.in_stage_order()
         ups = sorted(st.results[k].folder.name for k in st.results)
+        train: cf.Future[StageResult] | None = None
         if cfg.train.enabled and "planner-cache" in datasets:
-            stage_train(
-                st, datasets["planner-cache"], datasets.get("drivevqa"), datasets.get("reasoningvqa"), ups
+            args = (
+                st,
+                datasets["planner-cache"],
+                datasets.get("drivevqa"),
+                datasets.get("reasoningvqa"),
+                ups,
             )
+            if side is not None:
+                last_stage = threading.Event()
+                train = side.submit(stage_train, *args, on_last_stage=last_stage.set)
+                # exports and cards wait for the core that the two training processes free when
+                # only stage 3 is left (or for the stage's end: skipped, failed)
+                while not last_stage.wait(0.05) and not train.done():
+                    pass
+            else:
+                stage_train(*args)
         if d.exports:
             stage_exports(st, datasets, ups)
         stage_cards(st, datasets, ups)
+        if train is not None:
+            if cfg.report and not train.done():
+                from pipelines.report import preload_plotting, render_dataset_figures
+
+                # while stage 3 leaves a core free: matplotlib's import and the report's dataset
+                # figures (drawn from the datasets alone; the report writes these same bytes)
+                preload_plotting()
+                render_dataset_figures(st, datasets)
+            train.result()
+        st.in_stage_order()
         if cfg.report:
             stage_report(st, datasets, sorted(st.results[k].folder.name for k in st.results))
         del samples
     finally:
-        if isinstance(executor, RayExecutor):
-            executor.shutdown()
+        if side is not None:
+            side.shutdown(wait=True, cancel_futures=True)
+        executor.shutdown()
     return st
 
 

@@ -6,6 +6,7 @@ configuration: the training loop is :func:`planner.train.loop.train`."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -127,6 +128,68 @@ def _run_vlm_stages(
     return stages, curves, init_vlm
 
 
+def training_context() -> Any:
+    """The multiprocessing context of the training processes: a forkserver that has imported
+    torch, transformers, peft and the planner once (:mod:`pipelines._train_preload`), so each
+    training process forks warm in milliseconds instead of importing them again (seconds of CPU
+    each); spawn where there is no forkserver. The forkserver process is single-threaded apart
+    from library threads that survive ``fork`` (see the preload's docstring) and runs no torch
+    operation, so the children start torch's thread pool fresh."""
+    import multiprocessing as mp
+
+    if "forkserver" not in mp.get_all_start_methods():
+        return mp.get_context("spawn")
+    ctx = mp.get_context("forkserver")
+    # the preload is global to multiprocessing's one forkserver and only read when it starts: if
+    # another forkserver already runs in this process, children fork from it (still correct, only
+    # they import torch themselves)
+    ctx.set_forkserver_preload(["pipelines._train_preload"])
+    return ctx
+
+
+def start_training_processes() -> None:
+    """Start the training forkserver now, without waiting for it: its preload runs in the
+    background (call it where a core is idle, e.g. while the last synthetic logs render), so that
+    the ``train`` stage later finds it warm. Safe to call more than once."""
+    ctx = training_context()
+    if ctx.get_start_method() == "forkserver":
+        from multiprocessing import forkserver
+
+        forkserver.ensure_running()
+
+
+def _run_stage3(
+    args: tuple[Path, Path, str, int, int, int, str, int],
+) -> tuple[dict[str, Any], list[float], str]:
+    """Stage 3 (the VLM-guided planner) on the cache, from stage 0's planner and the last VLM
+    checkpoint (``init_vlm``, empty: untrained guidance); ``prefetch`` batches are loaded ahead
+    in a thread (see :func:`planner.train.loop.train`)."""
+    import torch
+
+    from planner.train.config import TrainConfig
+    from planner.train.loop import train
+
+    cache, folder, variant, steps, batch, seed, init_vlm, prefetch = args
+    torch.set_num_threads(1)
+    src = _train_source(Path(cache))
+    val = _open(Path(cache), "val")
+    s3 = TrainConfig(
+        stage=3,
+        variant=variant,
+        steps=steps,
+        batch_size=batch,
+        lr=2e-4,
+        seed=seed,
+        init_planner=str(folder / "stage0" / "final"),
+        init_vlm=init_vlm,
+        warmup_steps=max(1, steps // 10),
+    )
+    r3 = train(
+        s3, src, folder / "stage3", val_source=val, data_names=[str(cache)], quiet=True, prefetch=prefetch
+    )
+    return _summary(r3, [str(cache)], steps), [round(float(x), 4) for x in r3.losses], s3.init_planner
+
+
 def train_demo(
     cache: Path,
     drivevqa: Path | None,
@@ -139,6 +202,7 @@ def train_demo(
     seed: int = 0,
     vlm_steps: int | None = None,
     workers: int = 1,
+    on_last_stage: Callable[[], None] | None = None,
 ) -> dict[str, Any]:
     """Train the demo's stages into ``folder`` (stage0/, stage1/, stage2/, stage3/); returns the
     report: per stage the first and last training loss, samples/s, validation metrics and the
@@ -146,17 +210,12 @@ def train_demo(
     as many as stage 3, so the pipelines' step budget scales all VLM stages together).
 
     Stage 0 and the VLM stages (1 -> 2) do not depend on each other: with ``workers >= 2`` they
-    train at the same time in two processes (each single-threaded, so results do not depend on
-    the worker count); stage 3 then starts from both."""
-    import concurrent.futures as cf
-    import multiprocessing as mp
-
-    import torch
-
-    from planner.train.config import TrainConfig
-    from planner.train.loop import train
-
-    torch.set_num_threads(1)
+    train at the same time in two processes forked warm from the training forkserver
+    (:func:`training_context`), and stage 3 then runs in one of them, so the calling process
+    never imports torch. Every stage is single-threaded and seeded by its config, so the
+    weights do not depend on the worker count or on which process trained them.
+    ``on_last_stage()`` is called when only stage 3 is left (with two processes a core is then
+    free for the caller's other work)."""
     folder = Path(folder)
     planner_variant = variant if "-" in variant else f"gameformer-{variant}"
     vlm_batch = max(1, batch_size // 2)
@@ -168,34 +227,34 @@ def train_demo(
         Path(reasoning) if reasoning is not None else None,
         folder, planner_variant, vlm_steps, vlm_batch, seed,
     )  # fmt: skip
+
+    def a3(init_vlm: str, prefetch: int) -> tuple[Path, Path, str, int, int, int, str, int]:
+        return (Path(cache), folder, planner_variant, stage3_steps, vlm_batch, seed, init_vlm, prefetch)
+
     if workers >= 2:
-        with cf.ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as pool:
-            fut = pool.submit(_run_stage0, a0)
-            vlm_stages, vlm_curves, init_vlm = _run_vlm_stages(av)
-            s0_summary, s0_curve = fut.result()
+        import concurrent.futures as cf
+
+        with cf.ProcessPoolExecutor(2, mp_context=training_context()) as pool:
+            f0 = pool.submit(_run_stage0, a0)
+            fv = pool.submit(_run_vlm_stages, av)
+            s0_summary, s0_curve = f0.result()
+            vlm_stages, vlm_curves, init_vlm = fv.result()
+            if on_last_stage is not None:
+                on_last_stage()
+            # stage 3 alone leaves the second core to its batch loading (and the caller)
+            s3_summary, s3_curve, init_planner = pool.submit(_run_stage3, a3(init_vlm, 2)).result()
     else:
+        import torch
+
+        torch.set_num_threads(1)
         s0_summary, s0_curve = _run_stage0(a0)
         vlm_stages, vlm_curves, init_vlm = _run_vlm_stages(av)
-    stages: dict[str, Any] = {"stage0": s0_summary, **vlm_stages}
-    curves: dict[str, list[float]] = {"stage0": s0_curve, **vlm_curves}
-
-    src = _train_source(Path(cache))
-    val = _open(Path(cache), "val")
-    s3 = TrainConfig(
-        stage=3,
-        variant=planner_variant,
-        steps=stage3_steps,
-        batch_size=vlm_batch,
-        lr=2e-4,
-        seed=seed,
-        init_planner=str(folder / "stage0" / "final"),
-        init_vlm=init_vlm,
-        warmup_steps=max(1, stage3_steps // 10),
-    )
-    r3 = train(s3, src, folder / "stage3", val_source=val, data_names=[str(cache)], quiet=True)
-    stages["stage3"] = _summary(r3, [str(cache)], stage3_steps)
-    curves["stage3"] = [round(float(x), 4) for x in r3.losses]
-    stages["stage3"]["init_planner"] = s3.init_planner
+        if on_last_stage is not None:
+            on_last_stage()
+        s3_summary, s3_curve, init_planner = _run_stage3(a3(init_vlm, 0))
+    stages: dict[str, Any] = {"stage0": s0_summary, **vlm_stages, "stage3": s3_summary}
+    curves: dict[str, list[float]] = {"stage0": s0_curve, **vlm_curves, "stage3": s3_curve}
+    stages["stage3"]["init_planner"] = init_planner
     stages["stage3"]["init_vlm"] = init_vlm or None
 
     return {

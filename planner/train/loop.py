@@ -12,11 +12,12 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import itertools
 import logging
 import math
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -146,12 +147,43 @@ class _CsvLog:
         os.replace(tmp, self.path)
 
 
-def _load_batch(
-    adapter: SampleAdapter, source: Any, positions: range, seed: int, device: torch.device
-) -> dict:
+def _host_batch(adapter: SampleAdapter, source: Any, positions: range, seed: int) -> dict:
+    """The collated batch of stream ``positions`` on the host (reading, decoding, resizing)."""
     n = len(source)
     rows = [adapter(source, position_to_index(p, n, seed)) for p in positions]
-    return to_device(collate(pad_cameras(rows)), device)
+    return collate(pad_cameras(rows))
+
+
+def _host_batches(
+    adapter: SampleAdapter, source: Any, positions: Sequence[range], seed: int, prefetch: int
+) -> Iterator[dict]:
+    """The host batches of ``positions`` in order; with ``prefetch > 0`` a background thread
+    loads up to that many batches ahead, so that reading and decoding images (cv2 and numpy
+    release the GIL) overlap the model's steps on a core the step leaves idle. A batch is a
+    pure function of its positions (no global RNG is drawn), so prefetching does not change
+    what is trained on, nor the RNG stream the model's dropout draws from."""
+    if prefetch <= 0:
+        for pos in positions:
+            yield _host_batch(adapter, source, pos, seed)
+        return
+    import collections
+    import concurrent.futures as cf
+
+    with cf.ThreadPoolExecutor(1, thread_name_prefix="planner-prefetch") as pool:
+        pending: collections.deque[cf.Future[dict]] = collections.deque()
+        todo = iter(positions)
+        try:
+            for pos in itertools.islice(todo, prefetch + 1):
+                pending.append(pool.submit(_host_batch, adapter, source, pos, seed))
+            while pending:
+                batch = pending.popleft().result()
+                nxt = next(todo, None)
+                if nxt is not None:
+                    pending.append(pool.submit(_host_batch, adapter, source, nxt, seed))
+                yield batch
+        finally:
+            for f in pending:
+                f.cancel()
 
 
 @torch.no_grad()
@@ -194,11 +226,14 @@ def train(
     stop_after: int | None = None,
     data_names: Sequence[str] = (),
     quiet: bool = False,
+    prefetch: int = 0,
 ) -> TrainResult:
     """Train ``cfg.steps`` optimiser steps on ``source`` into ``run_dir``.
 
     ``resume``: continue from ``run_dir``'s latest checkpoint. ``stop_after``: stop (with a
-    checkpoint) after that many steps in total, as if killed there; a later call resumes."""
+    checkpoint) after that many steps in total, as if killed there; a later call resumes.
+    ``prefetch``: load up to that many batches ahead in a background thread (worth it where a
+    core is idle; the trained weights are the same either way)."""
     rank, world = _dist()
     if len(source) == 0:
         from drivecore.errors import ConfigError
@@ -251,6 +286,17 @@ def train(
     t0 = time.perf_counter()
     seen = 0
     step = start
+    batches = _host_batches(
+        adapter,
+        source,
+        [
+            batch_positions(st, micro, cfg.grad_accum, cfg.batch_size, rank, world)
+            for st in range(start, end)
+            for micro in range(cfg.grad_accum)
+        ],
+        cfg.seed,
+        prefetch,
+    )
     for step in range(start, end):
         lr = lr_at(cfg, step)
         for g in opt.param_groups:
@@ -258,13 +304,7 @@ def train(
         total = 0.0
         parts: dict[str, float] = {}
         for micro in range(cfg.grad_accum):
-            batch = _load_batch(
-                adapter,
-                source,
-                batch_positions(step, micro, cfg.grad_accum, cfg.batch_size, rank, world),
-                cfg.seed,
-                device,
-            )
+            batch = to_device(next(batches), device)
             sync = (
                 contextlib.nullcontext() if (world == 1 or micro == cfg.grad_accum - 1) else module.no_sync()
             )  # type: ignore[operator]
@@ -308,6 +348,7 @@ def train(
             _append_val(run_dir, ev)
         if rank == 0 and cfg.ckpt_every and done % cfg.ckpt_every == 0 and done < end:
             _checkpoint(run_dir, model, cfg, done, opt, csv_log)
+    batches.close()
     result.step = end
     result.samples_per_s = seen * world / max(time.perf_counter() - t0, 1e-9)
     if rank == 0:

@@ -130,6 +130,48 @@ def test_ray_executor_gives_the_same_manifests(baseline) -> None:
         shutil.rmtree(runs, ignore_errors=True)
 
 
+def _files(root: Path, pattern: str) -> dict[str, str]:
+    return {
+        str(f.relative_to(root)): hashlib.sha256(f.read_bytes()).hexdigest()
+        for f in sorted(root.glob(pattern))
+        if f.is_file() and f.name != "_timing.json"  # the only file that records a duration
+    }
+
+
+def _stage_rows(report: Path) -> list[str]:
+    text = report.read_text()
+    table = text[text.index("## Stages") : text.index("## Datasets")]
+    return [ln.split("|")[1].strip() for ln in table.splitlines() if ln.startswith("| ")][1:]
+
+
+@pytest.mark.slow
+@pytest.mark.e2e
+def test_two_workers_overlap_stages_yet_write_what_one_worker_writes(baseline) -> None:
+    """With 2 workers ReasoningVQA overlaps DriveVQA and the planner cache, training runs in two
+    forked processes and exports/cards overlap it: the same datasets, exports and trained
+    weights as the sequential 1-worker run, and a report that lists the stages in order."""
+    runs, moved, want, _ = baseline
+    try:
+        vlmp(runs, workers=2)
+        assert manifests(runs) == want
+        weights = "train/*/stage*/final/model.safetensors"
+        got_w, want_w = _files(runs, weights), _files(moved, weights)
+        assert len(want_w) == 4 and got_w == want_w
+        assert _files(runs, "exports/**/*") == _files(moved, "exports/**/*")
+        # the report's figures, but for the one of stage wall times
+        # (its folder's hash covers the stage summaries, training speed included: compare by name)
+        got_p = {Path(k).name: v for k, v in _files(runs, "report/*/*.png").items()}
+        want_p = {Path(k).name: v for k, v in _files(moved, "report/*/*.png").items()}
+        assert len(want_p) > 5 and got_p.keys() == want_p.keys()
+        del got_p["stage_seconds.png"], want_p["stage_seconds.png"]
+        assert got_p == want_p
+        got_rows = _stage_rows(next(runs.glob("report/*/report.md")))
+        assert got_rows == _stage_rows(next(moved.glob("report/*/report.md")))
+        assert got_rows.index("train") < got_rows.index("exports")
+    finally:
+        shutil.rmtree(runs, ignore_errors=True)
+
+
 @pytest.mark.e2e
 def test_one_corrupt_log_among_good_ones(tmp_path: Path) -> None:
     from drivecore.synth.config import SynthConfig

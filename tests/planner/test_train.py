@@ -261,3 +261,16 @@ def test_cli_vlm_checkpoint_reloads_with_its_tokenizer_and_answers(tmp_path, cap
     assert len(rec) == 1 and '"answer"' in rec[0] and '"plan_xyyaw"' in rec[0]
     assert main(["info", str(run)]) == 0
     assert '"num_queries": 4' in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("stage", [0, 3])
+def test_prefetching_batches_trains_the_same_weights(stage, tmp_path):
+    """Loading batches ahead in a thread changes neither the batches nor the RNG stream that
+    dropout draws from (dropout stays on here): the same losses and bit-identical weights."""
+    cfg = TrainConfig(stage=stage, steps=4, batch_size=2, lr=1e-3, grad_accum=2 if stage == 0 else 1)
+    src = random_source(6, 0, with_vqa=stage == 3)
+    runs = {k: train(cfg, src, tmp_path / f"p{k}", quiet=True, prefetch=k) for k in (0, 2)}
+    assert runs[0].losses == runs[2].losses and len(runs[0].losses) == 4
+    a = load_file(str(tmp_path / "p0" / "final" / "model.safetensors"))
+    b = load_file(str(tmp_path / "p2" / "final" / "model.safetensors"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
