@@ -86,7 +86,16 @@ def resolve_sources(
 
 def _phase1(args: tuple[str, DriveVQAConfig]) -> LogCandidates:
     folder, cfg = args
-    return log_candidates(LogReader(Path(folder)), cfg)
+    reader = LogReader(Path(folder))
+    if "images.parquet" in reader.manifest.get("files", {}):
+        reader.check_image_index()  # a clear error for an altered index, not a Parquet one
+    cands = log_candidates(reader, cfg)
+    if cfg.image_size is None and cands.rows:
+        # the content ids of the images (the store's sha256), for _shared_images in the parent
+        index = reader.image_rows
+        refs = {(str(c), int(t)) for r in cands.rows for c, t in r["image_refs"]}
+        cands.image_ids = {k: index[k][2] for k in sorted(refs)}
+    return cands
 
 
 def _image_bytes(
@@ -136,8 +145,10 @@ def write_log_rows(
     rows: Sequence[dict[str, Any]],
     cfg: DriveVQAConfig,
     provenance: dict[str, Any],
+    shared: Sequence[str] = (),
 ) -> int:
-    """Phase 3 for one log: rows + their images into the writer's per-log part."""
+    """Phase 3 for one log: rows + their images into the writer's per-log part. ``shared``:
+    image ids an earlier log stores (:func:`_shared_images`), left out of this log's part."""
     cache: dict[tuple[str, int], str] = {}
     # the source fingerprint: the log's store manifest lists the sha256 of each of its files
     prov = {
@@ -145,6 +156,14 @@ def write_log_rows(
         "log_fingerprint": sha256_hex((Path(reader.folder) / "manifest.json").read_bytes())[:16],
     }
     with writer.log(reader.log_id) as lw:
+        lw.stored_elsewhere(shared)
+        if cfg.image_size is None:
+            # pass-through: every image of the log in one gathered read, ids from the store's
+            # checked image index (no second hash of the bytes)
+            refs = list(dict.fromkeys((str(c), int(t)) for r in rows for c, t in r["image_refs"]))
+            sizes = {c.name: (c.width, c.height) for c in reader.cameras}
+            sizes.update({c: (0, 0) for c, _ in refs if c not in sizes})
+            cache.update(zip(refs, lw.add_store_images(reader, refs, sizes)))
         for r in rows:
             ids = []
             for cam, t in r["image_refs"]:
@@ -161,10 +180,39 @@ def write_log_rows(
 
 
 def _phase3(
-    args: tuple[str, str, DriveVQAConfig, list[str], list[str], list[dict[str, Any]], dict[str, Any]],
+    args: tuple[
+        str, str, DriveVQAConfig, list[str], list[str], list[dict[str, Any]], dict[str, Any], list[str]
+    ],
 ) -> int:
-    out, folder, cfg, sources, cams, rows, prov = args
-    return write_log_rows(_writer(Path(out), cfg, sources, cams), LogReader(Path(folder)), rows, cfg, prov)
+    out, folder, cfg, sources, cams, rows, prov, shared = args
+    w = _writer(Path(out), cfg, sources, cams)
+    return write_log_rows(w, LogReader(Path(folder)), rows, cfg, prov, shared)
+
+
+def _shared_images(
+    readers: Sequence[LogReader],
+    by_log: dict[str, list[dict[str, Any]]],
+    known: dict[str, dict[tuple[str, int], str]],
+) -> dict[str, list[str]]:
+    """Per log, the ids of its selected rows' images that a log earlier in log-id order uses
+    too (identical bytes: the store's sha256). The dataset stores each image once, in the first
+    log's image shard; telling each log up front lets its image part be final as written, so
+    the merge links every part instead of rewriting the ones with a few repeated images.
+    ``known``: per log, (camera, t_ns) -> id as phase 1 found them (else read from the index)."""
+    seen: set[str] = set()
+    out: dict[str, list[str]] = {}
+    for r in sorted(readers, key=lambda r: r.log_id):
+        rows = by_log.get(r.log_id, [])
+        if not rows:
+            continue
+        refs = {(str(c), int(t)) for row in rows for c, t in row["image_refs"]}
+        have = known.get(r.log_id, {})
+        index = have if all(k in have for k in refs) else {k: v[2] for k, v in r.image_rows.items()}
+        ids = {index[k] for k in refs}
+        if ids & seen:
+            out[r.log_id] = sorted(ids & seen)
+        seen |= ids
+    return out
 
 
 def dataset_cameras(readers: Sequence[LogReader], cfg: DriveVQAConfig) -> list[str]:
@@ -282,20 +330,40 @@ def build(
         by_log: dict[str, list[dict[str, Any]]] = {}
         for r in selected:
             by_log.setdefault(r["log_id"], []).append(r)
+        known = {c.log_id: c.image_ids for c in cands}
+        shared = _shared_images(readers, by_log, known) if cfg.image_size is None else {}
         todo = [r for r in readers if not writer.has_log(r.log_id)]
         t3 = bar.add_task("drivevqa: write", total=len(todo))
         jobs = [
-            (str(out), str(r.folder), cfg, [str(s) for s in sources], cams, by_log.get(r.log_id, []), prov)
+            (
+                str(out),
+                str(r.folder),
+                cfg,
+                [str(s) for s in sources],
+                cams,
+                by_log.get(r.log_id, []),
+                prov,
+                shared.get(r.log_id, []),
+            )
             for r in todo
         ]
         if mapper is not None:
             mapper(_phase3, jobs)
         elif workers <= 1:
             for rd, job in zip(todo, jobs):
-                write_log_rows(writer, rd, job[5], cfg, prov)
+                write_log_rows(writer, rd, job[5], cfg, prov, job[7])
                 bar.advance(t3)
         else:
             _map(_phase3, jobs, workers, lambda: bar.advance(t3), pool)
+        if shared and any(not writer.has_log(r.log_id) for r in todo):
+            # a mapper left failed logs out: a log that left its repeated images to one of them
+            # is redone with the images it now has to store itself
+            kept = [r for r in readers if writer.has_log(r.log_id)]
+            now = _shared_images(kept, by_log, known)
+            for r in kept:
+                if r in todo and now.get(r.log_id, []) != shared.get(r.log_id, []):
+                    writer.discard_log(r.log_id)
+                    write_log_rows(writer, r, by_log.get(r.log_id, []), cfg, prov, now.get(r.log_id, []))
     splits = {r.log_id: writer.split_of(r.log_id) for r in readers}
     counts: dict[str, int] = {}
     for c in cands:

@@ -81,6 +81,8 @@ class LogCandidates:
     log_id: str
     rows: list[dict[str, Any]]
     counts: dict[str, int]
+    # (camera, t_ns) -> content id (sha256) of the candidates' images, from the store's index
+    image_ids: dict[tuple[str, int], str] = field(default_factory=dict)
 
 
 def camera_order(available: Sequence[str], wanted: Sequence[str]) -> list[str]:

@@ -53,6 +53,13 @@ Writing (a producer: logs in any order, from any number of processes)::
 * Splits are per log, never per sample (``split=`` on ``w.log`` overrides the hash split).
 * Memory: one log's rows and images while writing it; one shard plus one log part at merge.
 * Rows without images (text only, planner feature caches) simply leave ``image_ids`` out.
+* From a scene store, ``lw.add_store_images(log_reader, [(camera, t_ns), ...], sizes)`` adds many
+  images with one gathered read and takes their ids from the store's checked image index (no
+  second hash of the bytes). ``lw.stored_elsewhere(ids)`` names images an earlier log (log-id
+  order) stores too: the log's part leaves them out, so every part becomes its image shard by
+  a hard link and the merge copies no image bytes.
+* A scene-store source is fingerprinted from its logs' manifests (they hash every file), not by
+  reading its images again.
 
 Reading (the trainer; map-style, DataLoader/DDP-safe, files opened lazily per process)::
 

@@ -134,6 +134,35 @@ class Columns:
         return [f.name for f in self.fields] + list(self.json) + list(self.tensors)
 
 
+def _str_keys_only(obj: Any) -> bool:
+    """True when every dict in ``obj`` (nested in dicts and lists) has only ``str`` keys."""
+    if isinstance(obj, dict):
+        if not all(type(k) is str for k in obj):
+            return False
+        vals: Any = obj.values()
+    elif isinstance(obj, list | tuple):
+        vals = obj
+    else:
+        return True
+    # recurse into containers only (a waypoint list is mostly scalars)
+    return all(_str_keys_only(v) for v in vals if isinstance(v, dict | list | tuple))
+
+
+def fast_canonical_json(obj: Any) -> str:
+    """:func:`drivecore.hashing.canonical_json`, with the C encoder where that gives the same
+    text: plain JSON data (dicts with ``str`` keys, lists, str, int, finite float, bool, None).
+    The C encoder refuses everything canonical_json converts (numpy scalars and arrays,
+    dataclasses, paths, plain enums: TypeError; NaN and infinities: ValueError) and those go
+    the canonical way; the one thing it would silently write differently, non-``str`` dict
+    keys (sorted by value, not by text), is checked for first."""
+    if _str_keys_only(obj):
+        try:
+            return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=False)
+        except (TypeError, ValueError):
+            pass
+    return canonical_json(obj)
+
+
 def rows_to_table(columns: Columns, rows: Sequence[Mapping[str, Any]], where: str) -> pa.Table:
     """Convert row dicts (reserved columns already filled) into a table of the full schema.
 
@@ -158,9 +187,17 @@ def rows_to_table(columns: Columns, rows: Sequence[Mapping[str, Any]], where: st
             continue
         if name in columns.json:
             vals = []
+            memo: dict[int, str] = {}  # one object shared by many rows (e.g. provenance): once
             for r in rows:
                 try:
-                    vals.append(None if r.get(name) is None else canonical_json(r[name]))
+                    v = r.get(name)
+                    if v is None:
+                        vals.append(None)
+                        continue
+                    text = memo.get(id(v))
+                    if text is None:
+                        text = memo[id(v)] = fast_canonical_json(v)
+                    vals.append(text)
                 except (TypeError, ValueError) as e:
                     raise ValueError(
                         f"{where}: sample {r.get(SAMPLE_ID)!r}: JSON column {name!r} is not JSON-able ({e})"

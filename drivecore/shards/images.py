@@ -23,7 +23,7 @@ IMAGE_SCHEMA = pa.schema(
 )
 
 
-def image_id(data: bytes) -> str:
+def image_id(data: bytes | memoryview) -> str:
     """Content id of an encoded image: the sha256 hex of its bytes."""
     return hashlib.sha256(data).hexdigest()
 
@@ -41,7 +41,7 @@ class ImageMeta:
     format: str
 
 
-def sniff(data: bytes) -> tuple[str, int, int]:
+def sniff(data: bytes | memoryview) -> tuple[str, int, int]:
     """(format, width, height) from the JPEG / PNG header, without decoding the pixels.
 
     Returns ("", 0, 0) when the bytes are neither.

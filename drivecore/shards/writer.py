@@ -6,7 +6,8 @@ complete). Phase 2 (:meth:`DatasetWriter.finalize`, one process): a plan is comp
 markers alone (rows sorted by split, log id, sample id; images de-duplicated by content id),
 then every shard of the plan is written atomically, then the data card, then ``manifest.json``.
 A log's images are encoded once, in their final form, when the log is committed; the merge
-hard-links that file into ``images/`` (rewriting it only to drop images an earlier log stored).
+hard-links that file into ``images/`` (rewriting it only to drop images an earlier log stored,
+which a producer avoids by naming them up front: :meth:`LogWriter.stored_elsewhere`).
 A crash anywhere leaves complete parts and complete shards, which the rerun keeps; the result is
 byte-identical to an uninterrupted run because it is a pure function of the complete parts.
 """
@@ -20,7 +21,7 @@ import logging
 import os
 import re
 import shutil
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence, Set
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +30,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from drivecore.atomic_io import atomic_open, atomic_write_json, clean_temp_files
-from drivecore.hashing import canonical_json, fingerprint, sha256_hex, stable_id
+from drivecore.hashing import canonical_json, file_sha256, fingerprint, sha256_hex, stable_id
 from drivecore.provenance import generator_info, library_versions
 from drivecore.schema import NUPLAN_CAMERAS, ImageRecord
 from drivecore.shards.columns import Columns, TensorSpec, row_nbytes, rows_to_table
@@ -53,6 +54,7 @@ from drivecore.shards.layout import (
     normalize_ratios,
     shard_name,
 )
+from drivecore.store import is_store
 
 log = logging.getLogger(__name__)
 
@@ -95,6 +97,19 @@ def _table_bytes(table: pa.Table, **kw: Any) -> pa.Buffer:
     return sink.getvalue()
 
 
+def _binary_column(blobs: Sequence[bytes | memoryview]) -> pa.Array:
+    """A binary array of ``blobs`` built with one copy of their bytes (one join into the data
+    buffer), not one Python-level conversion per value."""
+    lens = np.fromiter((len(b) for b in blobs), np.int64, len(blobs))
+    total = int(lens.sum())
+    if total >= (1 << 31) - 1:  # int32 offsets of pa.binary() would overflow: let Arrow chunk it
+        return pa.array([bytes(b) for b in blobs], pa.binary())
+    offsets = np.zeros(len(blobs) + 1, np.int32)
+    np.cumsum(lens, out=offsets[1:])
+    data = b"".join(blobs)
+    return pa.Array.from_buffers(pa.binary(), len(blobs), [None, pa.py_buffer(offsets), pa.py_buffer(data)])
+
+
 def _write_part(path: Path, data: pa.Buffer, durable: bool = False) -> None:
     """Temp file + rename. Row parts skip the fsync: they only need to survive a killed process
     (a machine crash can at worst truncate one, which the merge detects by size). Image parts
@@ -106,6 +121,45 @@ def _write_part(path: Path, data: pa.Buffer, durable: bool = False) -> None:
             f.flush()
             os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def _store_fingerprint(p: Path) -> dict[str, Any]:
+    """Fingerprint of a scene store (or one log folder of it) that does not grow with the
+    image bytes.
+
+    A complete log is covered by its ``manifest.json``, which lists the sha256 of every file of
+    the log (the image bytes through the digests of the image index), so its manifest's hash
+    stands for the whole log; hashing the files again, as :func:`drivecore.hashing.fingerprint`
+    does for a plain folder, reads every image. Other files of the store folder (e.g. sidecar
+    JSON) are hashed as they are; folders without a manifest (incomplete logs, invisible to
+    readers) are left out."""
+    if (p / "manifest.json").is_file():
+        logs, loose = [p], []
+    else:
+        entries = sorted(p.iterdir())
+        logs = [c for c in entries if (c / "manifest.json").is_file()]
+        loose = [c for c in entries if c.is_file()]
+    items: list[tuple[str, str, int]] = []
+    for d in logs:
+        m = d / "manifest.json"
+        data = m.read_bytes()
+        try:
+            files = json.loads(data).get("files", {})
+        except json.JSONDecodeError as e:
+            raise ShardError(m, f"unreadable scene-store manifest ({e})") from e
+        size = len(data) + sum(int(f.get("bytes", 0)) for f in files.values())
+        items.append((m.relative_to(p).as_posix(), hashlib.sha256(data).hexdigest(), size))
+    for f in loose:
+        items.append((f.name, file_sha256(f), f.stat().st_size))
+    h = hashlib.sha256()
+    for rel, digest, _ in sorted(items):
+        h.update(rel.encode() + b"\0" + digest.encode() + b"\0")
+    return {
+        "path": str(p),
+        "size": sum(n for _, _, n in items),
+        "sha256": h.hexdigest(),
+        "scheme": "scene-store-manifests",
+    }
 
 
 def _plain_dumps(obj: Any) -> str:
@@ -129,28 +183,50 @@ class LogWriter:
         self.log_id = log_id
         self.split = split
         self._rows: list[dict[str, Any]] = []
-        self._images: dict[str, tuple[str, int, int, int, str, bytes]] = {}
+        self._images: dict[str, tuple[str, int, int, int, str, bytes | memoryview]] = {}
         self._cams: dict[str, set[str]] = {}  # byte-identical frames may come from several cameras
+        self._elsewhere: set[str] = set()
         self._done = False
 
+    def stored_elsewhere(self, ids: Iterable[str]) -> None:
+        """Declare image ids that a log earlier in log-id order of this dataset stores too: rows
+        still reference them (add them as usual), but this log's part leaves their bytes out, so
+        the part is final as it is (the merge links it instead of rewriting it without them).
+        The merge checks that an earlier log does store each of them."""
+        self._elsewhere.update(ids)
+
     def add_image(
-        self, data: bytes, camera: str, t_ns: int, width: int = 0, height: int = 0, format: str = ""
+        self,
+        data: bytes | memoryview,
+        camera: str,
+        t_ns: int,
+        width: int = 0,
+        height: int = 0,
+        format: str = "",
+        *,
+        known_id: str | None = None,
     ) -> str:
         """Store one encoded image (once per content) and return its id (sha256 hex of ``data``).
 
         ``width``/``height`` (pixels) and ``format`` are read from the JPEG/PNG header when 0/"".
+        ``known_id`` is the sha256 hex of ``data`` when the caller already has it from a checked
+        source (a scene store's image index, :meth:`add_store_images`): it is used instead of
+        hashing the bytes again. ``data`` may be a read-only byte view (kept, not copied, until
+        the log is committed).
         """
         if camera not in self._w._cam_index:
             raise RowError(
                 f"log {self.log_id}",
                 f"image of camera {camera!r}, not one of the dataset's {self._w.cameras}",
             )
-        data = bytes(data)
-        iid = image_id(data)
+        if not isinstance(data, (bytes, memoryview)):
+            data = bytes(data)
+        iid = known_id if known_id is not None else image_id(data)
         self._cams.setdefault(iid, set()).add(camera)
         if iid in self._images:
             return iid
-        fmt, w, h = sniff(data)
+        # the header is enough for the format and size (sniff stops at the frame header)
+        fmt, w, h = sniff(data) if not (width and height and format) else (format, width, height)
         self._images[iid] = (
             camera,
             int(t_ns),
@@ -166,6 +242,46 @@ class LogWriter:
         if rec.data is None:
             raise RowError(f"log {self.log_id}", f"image {rec.camera}@{rec.t_ns} has no bytes")
         return self.add_image(rec.data, rec.camera, rec.t_ns, rec.width, rec.height, rec.format)
+
+    def add_store_images(
+        self,
+        reader: Any,
+        refs: Iterable[tuple[str, int]],
+        sizes: Mapping[str, tuple[int, int]] | None = None,
+    ) -> list[str]:
+        """Add the images (camera, t_ns) of a scene-store log (:class:`drivecore.store.LogReader`)
+        and return their ids in the order of ``refs``.
+
+        The ids are the sha256 digests of the store's image index, which the store writer took
+        from the very bytes it wrote; the index is first checked against the log's manifest
+        (:meth:`LogReader.check_image_index`: a cheap check, the bytes are not rehashed). A
+        reader of the dataset still checks every image against its id
+        (:meth:`drivecore.shards.reader.ImageStore.bytes`). The bytes are gathered with one
+        read per image into one buffer and kept as views of it until the commit.
+        ``sizes``: (width, height) in pixels per camera; by default the index's, else the header's.
+        """
+        refs = [(str(c), int(t)) for c, t in refs]
+        # first-seen order: of several images with identical bytes, the first one added is the
+        # one stored (as with add_image)
+        uniq = list(dict.fromkeys(refs))
+        reader.check_image_index()
+        data, bounds = reader.read_images(uniq)
+        view = memoryview(data).toreadonly()
+        rows = reader.image_rows
+        ids: dict[tuple[str, int], str] = {}
+        b = bounds.tolist()
+        for i, (cam, t) in enumerate(uniq):
+            _, _, sha, fmt, w, h = rows[(cam, t)]
+            if sizes is not None and cam in sizes:
+                w, h = sizes[cam]
+            blob = view[b[i] : b[i + 1]]
+            # the format as the header says (what add_image records), the size as given
+            if w and h:
+                f = sniff(blob[:32])[0]
+            else:
+                f, w, h = sniff(blob)
+            ids[(cam, t)] = self.add_image(blob, cam, t, w, h, f or "bin", known_id=sha)
+        return [ids[k] for k in refs]
 
     def add_views(self, reader: Any, t_ns: int, tolerance_ns: int = 50_000_000) -> list[str]:
         """Add, from a scene-store log (:class:`drivecore.store.LogReader`), the image of each of
@@ -249,7 +365,7 @@ class LogWriter:
         if self._done:
             return
         self._done = True
-        self._w._commit_log(self.log_id, self.split, self._rows, self._images)
+        self._w._commit_log(self.log_id, self.split, self._rows, self._images, self._elsewhere)
         self._rows = []
         self._images = {}
         self._cams = {}
@@ -439,6 +555,17 @@ class DatasetWriter:
             return log_id in self._complete_logs
         return (self._logs_dir / f"{self._key(log_id)}.json").is_file()
 
+    def discard_log(self, log_id: str) -> None:
+        """Forget a written (not yet merged) log: its marker first, then its parts."""
+        if self._complete_logs is not None:
+            raise DatasetMismatchError(
+                self.root / MANIFEST, f"dataset is complete; cannot drop log {log_id!r}"
+            )
+        key = self._key(log_id)
+        for name in (f"{key}.json", f"{key}.rows.parquet", f"{key}.images.parquet"):
+            with contextlib.suppress(FileNotFoundError):
+                (self._logs_dir / name).unlink()
+
     def log(self, log_id: str, split: str | None = None) -> LogWriter:
         """Start a log. ``split`` overrides the hash split (e.g. an official split list)."""
         if not isinstance(log_id, str) or not log_id:
@@ -480,7 +607,8 @@ class DatasetWriter:
         log_id: str,
         split: str,
         rows: list[dict[str, Any]],
-        images: Mapping[str, tuple[str, int, int, int, str, bytes]],
+        images: Mapping[str, tuple[str, int, int, int, str, bytes | memoryview]],
+        elsewhere: Set[str] = frozenset(),
     ) -> None:
         if self._complete_logs is not None:
             return  # the finished dataset already holds this log
@@ -494,7 +622,10 @@ class DatasetWriter:
         except ValueError as e:
             raise RowError(where, str(e)) from e
         used = {i for r in rows for i in r[IMAGE_IDS]}
-        ims = sorted((im[1], im[0], iid) for iid, im in images.items() if iid in used)
+        shared = sorted(used & elsewhere)
+        ims = sorted(
+            (im[1], im[0], iid) for iid, im in images.items() if iid in used and iid not in elsewhere
+        )
         img_table = pa.Table.from_pydict(
             {
                 "image_id": [iid for _, _, iid in ims],
@@ -504,7 +635,7 @@ class DatasetWriter:
                 "width": [images[iid][2] for _, _, iid in ims],
                 "height": [images[iid][3] for _, _, iid in ims],
                 "format": [images[iid][4] for _, _, iid in ims],
-                "data": [images[iid][5] for _, _, iid in ims],
+                "data": _binary_column([images[iid][5] for _, _, iid in ims]),
             },
             schema=IMAGE_SCHEMA,
         )
@@ -528,6 +659,8 @@ class DatasetWriter:
             "images": [iid for _, _, iid in ims],
             "files": files,
         }
+        if shared:
+            marker["shared_images"] = shared
         atomic_write_json(self._logs_dir / f"{key}.json", marker)
 
     # ------------------------------------------------------------------ phase 2: merge
@@ -559,6 +692,13 @@ class DatasetWriter:
         seen: set[str] = set()
         for key in sorted(markers, key=lambda k: markers[k]["log_id"]):
             ids = markers[key]["images"]
+            missing = [i for i in markers[key].get("shared_images", ()) if i not in seen]
+            if missing:
+                raise ShardError(
+                    self._logs_dir / f"{key}.json",
+                    f"log {markers[key]['log_id']} leaves {len(missing)} image(s) (e.g. {missing[0][:16]}...) "
+                    "to an earlier log, which does not store them; delete its .json marker to redo the log",
+                )
             keep = [j for j, iid in enumerate(ids) if iid not in seen]
             seen.update(ids)
             if keep:
@@ -666,16 +806,16 @@ class DatasetWriter:
         self, entry: Mapping[str, Any], done_dir: Path, markers: Mapping[str, Any], images: bool
     ) -> dict[str, Any]:
         rel = entry["path"]
+        if images and entry.get("link"):
+            # a link is redone on a rerun as cheaply as a done marker is checked: no marker
+            return self._link_images(entry, markers)
         path = self.root / rel
         done = done_dir / (rel.replace("/", "__") + ".json")
         if done.is_file() and path.is_file():
             rec = json.loads(done.read_text(encoding="utf-8"))
             if path.stat().st_size == rec["bytes"]:
                 return dict(rec)
-        if images and entry.get("link"):
-            rec = self._link_images(entry, markers)
-        else:
-            rec = _write_shard(self, entry, markers, images)
+        rec = _write_shard(self, entry, markers, images)
         atomic_write_json(done, rec)
         return rec
 
@@ -685,17 +825,20 @@ class DatasetWriter:
         key = entry["pieces"][0][0]
         src = self._logs_dir / f"{key}.images.parquet"
         dst = self.root / entry["path"]
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        with contextlib.suppress(FileNotFoundError):
-            dst.unlink()
-        try:
-            os.link(src, dst)
-        except OSError:
-            tmp = dst.with_name(f".tmp-{dst.name}")
-            shutil.copyfile(src, tmp)
-            os.replace(tmp, dst)
-        os.chmod(dst, _PUBLIC_MODE)
         info = markers[key]["files"]["images"]
+        # a rerun of the same plan (a crash after this shard) keeps the link or complete copy
+        # (a copy lands by rename, so a present file is whole; a new plan wipes images/)
+        if not (dst.is_file() and (os.path.samefile(src, dst) or dst.stat().st_size == info["bytes"])):
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            with contextlib.suppress(FileNotFoundError):
+                dst.unlink()
+            try:
+                os.link(src, dst)
+            except OSError:
+                tmp = dst.with_name(f".tmp-{dst.name}")
+                shutil.copyfile(src, tmp)
+                os.replace(tmp, dst)
+        os.chmod(dst, _PUBLIC_MODE)
         return {
             "path": entry["path"],
             "rows": entry["rows"],
@@ -712,7 +855,7 @@ class DatasetWriter:
                 p = Path(s)
                 if not p.exists():
                     raise ShardError(p, "source listed for the manifest does not exist")
-                out.append(fingerprint(p))
+                out.append(_store_fingerprint(p) if is_store(p) else fingerprint(p))
         uniq = {canonical_json(s): s for s in out}
         return [uniq[k] for k in sorted(uniq)]
 
