@@ -149,22 +149,151 @@ def _describe(item: Any) -> str:
 def _synth_task(args: tuple[dict[str, Any], int, str]) -> str:
     """Simulate, render and store one synthetic log (skipped when a previous run stored it)."""
     synth_cfg, index, store_dir = args
-    from drivecore.atomic_io import atomic_write_json, atomic_write_text
     from drivecore.config import from_dict
-    from drivecore.store import SceneStore
     from drivecore.synth.config import SynthConfig
     from drivecore.synth.generate import build_log
 
-    store = SceneStore(store_dir)
+    log_id = _synth_done(store_dir, index)
+    if log_id is not None:
+        return log_id
+    res, lg, _, _ = build_log(from_dict(SynthConfig, synth_cfg), index)
+    _write_synth_log(store_dir, index, lg, res.sidecar)
+    return str(lg.meta.log_id)
+
+
+# The split synth stage (``workers >= 2`` or Ray): one log is ~10 % simulation and ~85 % camera
+# rendering, and the demo has few logs of uneven length, so per-log tasks leave workers idle. The
+# stage runs instead (1) one simulation task per log, pickled under ``work/<log>/``, (2) as soon
+# as a log is simulated, rendering tasks of ``SYNTH_CHUNK_FRAMES`` camera frames each (a frame
+# depends only on the log and its own time), its short last range last, writing their JPEGs
+# beside it, and (3) one task per log that joins its frames in time order and writes the store
+# and sidecar: the bytes of the per-log task. Every file is written atomically, so a killed stage
+# resumes from the files that exist.
+SYNTH_CHUNK_FRAMES = 24  # ~1.5 s of rendering for the 8-camera rig: an idle tail of < 1 s
+
+# the last simulation result a task loaded, so that this worker's next frames of the same log skip
+# the load (and reuse the renderer's prepared scene of it); per thread, as single-item maps run in
+# the stage's own threads
+_SIM_LOCAL = threading.local()
+
+
+def _sim_cache() -> dict[str, Any]:
+    if not hasattr(_SIM_LOCAL, "cache"):
+        _SIM_LOCAL.cache = {}
+    cache: dict[str, Any] = _SIM_LOCAL.cache
+    return cache
+
+
+def _synth_done(store_dir: str, index: int) -> str | None:
+    """The id of log ``index`` when a previous run stored it completely, else ``None``."""
+    from drivecore.store import SceneStore
+
     done = Path(store_dir).parent / "done" / f"{index:05d}.txt"
-    if done.exists() and store.has(done.read_text().strip()):
-        return done.read_text().strip()
+    if done.exists():
+        log_id = done.read_text().strip()
+        if SceneStore(store_dir).has(log_id):
+            return log_id
+    return None
+
+
+def _synth_work(store_dir: str, index: int) -> Path:
+    return Path(store_dir).parent / "work" / f"{index:05d}"
+
+
+def _load_sim(path: Path) -> Any:
+    import pickle
+
+    cache = _sim_cache()
+    res = cache.get(str(path))
+    if res is None:
+        with open(path, "rb") as f:
+            # written by this stage's own simulation task, inside this run's folder
+            res = pickle.load(f)  # noqa: S301
+        cache.clear()
+        cache[str(path)] = res
+    return res
+
+
+def _synth_sim_task(args: tuple[dict[str, Any], int, str]) -> int:
+    """Simulate log ``index`` (kept from an interrupted run when its pickle exists); returns its
+    number of camera frames."""
+    import pickle
+
+    from drivecore.atomic_io import atomic_write_bytes
+    from drivecore.config import from_dict
+    from drivecore.synth.config import SynthConfig
+    from drivecore.synth.generate import camera_frame_count
+    from drivecore.synth.world import simulate_log
+
+    synth_cfg, index, store_dir = args
     cfg = from_dict(SynthConfig, synth_cfg)
-    res, lg, _, _ = build_log(cfg, index)
-    store.write(lg)
-    atomic_write_json(Path(store_dir).parent / "sidecars" / f"{lg.meta.log_id}.hidden.json", res.sidecar)
-    atomic_write_text(done, lg.meta.log_id)
-    return lg.meta.log_id
+    path = _synth_work(store_dir, index) / "sim.pkl"
+    if path.exists():
+        res = _load_sim(path)
+    else:
+        res = simulate_log(cfg, index)
+        atomic_write_bytes(path, pickle.dumps(res, protocol=pickle.HIGHEST_PROTOCOL))
+        _sim_cache().clear()
+        _sim_cache()[str(path)] = res  # this worker may get the log's first frames next
+    return camera_frame_count(res, cfg)
+
+
+def _frames_path(store_dir: str, index: int, k0: int, k1: int) -> Path:
+    return _synth_work(store_dir, index) / f"frames-{k0:05d}-{k1:05d}.pkl"
+
+
+def _synth_render_task(args: tuple[dict[str, Any], int, str, int, int]) -> str:
+    """Render camera frames ``k0 <= k < k1`` of a simulated log into a file beside its pickle."""
+    import pickle
+
+    from drivecore.atomic_io import atomic_write_bytes
+    from drivecore.config import from_dict
+    from drivecore.synth.config import SynthConfig
+    from drivecore.synth.generate import render_images
+
+    synth_cfg, index, store_dir, k0, k1 = args
+    out = _frames_path(store_dir, index, k0, k1)
+    if not out.exists():
+        res = _load_sim(_synth_work(store_dir, index) / "sim.pkl")
+        _, images, _ = render_images(res, from_dict(SynthConfig, synth_cfg), frames=(k0, k1))
+        atomic_write_bytes(out, pickle.dumps(images, protocol=pickle.HIGHEST_PROTOCOL))
+    return str(out)
+
+
+def _synth_store_task(args: tuple[dict[str, Any], int, str, list[tuple[int, int]]]) -> str:
+    """Join a log's rendered frame ranges, tag it and write it to the store with its sidecar."""
+    import pickle
+    import shutil
+
+    from drivecore.config import from_dict
+    from drivecore.synth.config import SynthConfig
+    from drivecore.synth.generate import assemble_log, synth_cameras
+
+    synth_cfg, index, store_dir, ranges = args
+    log_id = _synth_done(store_dir, index)
+    if log_id is None:
+        work = _synth_work(store_dir, index)
+        res = _load_sim(work / "sim.pkl")
+        images: dict[tuple[str, int], bytes] = {}
+        for k0, k1 in ranges:
+            with open(_frames_path(store_dir, index, k0, k1), "rb") as f:
+                images.update(pickle.load(f))  # noqa: S301 (this stage's own render task)
+        lg = assemble_log(res, synth_cameras(from_dict(SynthConfig, synth_cfg)), images)
+        _write_synth_log(store_dir, index, lg, res.sidecar)
+        log_id = lg.meta.log_id
+        _sim_cache().pop(str(work / "sim.pkl"), None)
+        shutil.rmtree(work, ignore_errors=True)
+    return log_id
+
+
+def _write_synth_log(store_dir: str, index: int, lg: Any, sidecar: dict[str, Any]) -> None:
+    """The store, then the sidecar, then the ``done`` marker (what a rerun checks)."""
+    from drivecore.atomic_io import atomic_write_json, atomic_write_text
+    from drivecore.store import SceneStore
+
+    SceneStore(store_dir).write(lg)
+    atomic_write_json(Path(store_dir).parent / "sidecars" / f"{lg.meta.log_id}.hidden.json", sidecar)
+    atomic_write_text(Path(store_dir).parent / "done" / f"{index:05d}.txt", lg.meta.log_id)
 
 
 def _ingest_task(args: tuple[str, str, dict[str, Any]]) -> list[dict[str, Any]]:
@@ -210,10 +339,88 @@ def _stage(
     return res
 
 
-def stage_synth(st: RunState) -> StageResult:
-    s = st.cfg.synth
-    synth_cfg = {
-        "seed": st.cfg.seed,
+def _synth_per_log(st: RunState, synth_cfg: dict[str, Any], store: str) -> dict[int, str]:
+    """One task per log: simulate, render, store. Returns {log index: first error line}."""
+    items = [(synth_cfg, i, store) for i in range(int(synth_cfg["n_logs"]))]
+    outcomes = _with_progress(st, "synth: simulate + render", _synth_task, items)
+    return {o.item[1]: o.error.splitlines()[0] for o in outcomes if not o.ok}
+
+
+def _synth_split(st: RunState, synth_cfg: dict[str, Any], store: str) -> dict[int, str]:
+    """Simulation, frame-range rendering and store tasks (see ``SYNTH_CHUNK_FRAMES``); the logs a
+    previous run stored are skipped. Returns {log index: first error line}.
+
+    A log's frames are queued as soon as its simulation ends (one thread per log runs its render
+    and store maps on the shared executor), behind the simulations still queued: no worker waits
+    for the slowest simulation. The frames are queued longest range first."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    errors: dict[int, str] = {}
+    lock = threading.Lock()
+    todo = [i for i in range(int(synth_cfg["n_logs"])) if _synth_done(store, i) is None]
+    threads: list[threading.Thread] = []
+    left = {"sims": len(todo), "chunks": 0, "total": len(todo)}
+
+    def failed(outcomes: list[TaskOutcome]) -> None:
+        with lock:
+            for o in outcomes:
+                if not o.ok:
+                    errors.setdefault(o.item[1], o.error.splitlines()[0])
+
+    cols = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
+    with Progress(*cols, disable=st.quiet) as bar:
+        task = bar.add_task("synth: simulate + render", total=len(todo))
+
+        def chunk_done(_o: TaskOutcome) -> None:
+            bar.advance(task)
+            with lock:
+                left["chunks"] -= 1
+                idle = left["sims"] == 0 and left["chunks"] < st.cfg.workers
+            if idle:  # the last frames leave a worker idle: a core for the training processes' imports
+                st.warm_training()
+
+        def render_and_store(i: int, ranges: list[tuple[int, int]]) -> None:
+            chunks = sorted(((synth_cfg, i, store, k0, k1) for k0, k1 in ranges), key=lambda c: c[3] - c[4])
+            try:
+                failed(st.executor.map(_synth_render_task, chunks, on_done=chunk_done))
+                if i not in errors:
+                    # logs with no new frames still go through it: it finishes an interrupted write
+                    item = (synth_cfg, i, store, ranges)
+                    failed(st.executor.map(_synth_store_task, [item], on_done=lambda _o: bar.advance(task)))
+            except Exception as e:  # e.g. the executor itself failed: this log fails, the others go on
+                with lock:
+                    errors.setdefault(i, f"{type(e).__name__}: {e}")
+
+        def simulated(o: TaskOutcome) -> None:
+            bar.advance(task)
+            with lock:
+                left["sims"] -= 1
+            if not o.ok:
+                failed([o])
+                return
+            i, n = o.item[1], int(o.result)
+            ranges = [(k, min(k + SYNTH_CHUNK_FRAMES, n)) for k in range(0, n, SYNTH_CHUNK_FRAMES)]
+            with lock:
+                left["chunks"] += len(ranges)
+                left["total"] += len(ranges) + 1  # its frame ranges and its store task
+                bar.update(task, total=left["total"])
+            t = threading.Thread(target=render_and_store, args=(i, ranges), name=f"vlmp-synth-{i}")
+            t.start()
+            threads.append(t)
+
+        try:
+            st.executor.map(_synth_sim_task, [(synth_cfg, i, store) for i in todo], on_done=simulated)
+        finally:
+            for t in threads:
+                t.join()
+    return errors
+
+
+def synth_config_dict(cfg: PipelineConfig) -> dict[str, Any]:
+    """The :class:`drivecore.synth.config.SynthConfig` fields of a run (what the synth tasks get)."""
+    s = cfg.synth
+    return {
+        "seed": cfg.seed,
         "n_logs": s.logs,
         "duration_s": s.duration_s,
         "cameras": s.cameras,
@@ -225,33 +432,29 @@ def stage_synth(st: RunState) -> StageResult:
         "traffic_density": s.traffic_density,
     }
 
+
+def stage_synth(st: RunState) -> StageResult:
+    synth_cfg = synth_config_dict(st.cfg)
+
     def body(folder: Path) -> dict[str, Any]:
         store = folder / "store"
         store.mkdir(parents=True, exist_ok=True)
         from drivecore.store import SceneStore
 
         done = set(SceneStore(store).log_ids())
-        items = [(synth_cfg, i, str(store)) for i in range(s.logs)]
-        finished = [0]
+        if st.cfg.workers >= 2 or st.executor.name != "local":
+            errors = _synth_split(st, synth_cfg, str(store))
+        else:  # one worker: per-log tasks in this process, nothing to balance
+            errors = _synth_per_log(st, synth_cfg, str(store))
+        for index in sorted(errors):
+            st.failures.append({"stage": "synth", "item": f"log {index}", "error": errors[index]})
+        import shutil
 
-        def on_done(_o: TaskOutcome) -> None:
-            # the last logs leave a worker idle: a core for the training processes' imports
-            finished[0] += 1
-            if len(items) - finished[0] < st.cfg.workers:
-                st.warm_training()
-
-        outcomes = _with_progress(st, "synth: simulate + render", _synth_task, items, on_done)
-        failed = [o for o in outcomes if not o.ok]
-        for o in failed:
-            st.failures.append(
-                {"stage": "synth", "item": f"log {o.item[1]}", "error": o.error.splitlines()[0]}
-            )
+        shutil.rmtree(folder / "work", ignore_errors=True)  # what logs that failed left
         logs = SceneStore(store).log_ids()
         if not logs:
-            raise DriveCoreError(
-                "synth produced no logs: " + "; ".join(o.error.splitlines()[0] for o in failed)
-            )
-        return {"store": str(store), "logs": logs, "resumed_logs": sorted(done), "failed": len(failed)}
+            raise DriveCoreError("synth produced no logs: " + "; ".join(errors[i] for i in sorted(errors)))
+        return {"store": str(store), "logs": logs, "resumed_logs": sorted(done), "failed": len(errors)}
 
     return _stage(st, "synth", {"synth": synth_cfg}, synth_cfg, body)
 

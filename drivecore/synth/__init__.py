@@ -11,6 +11,7 @@ Main entry points::
 
 from __future__ import annotations
 
+import importlib
 from typing import Any
 
 from drivecore.synth.config import MapConfig, SynthConfig
@@ -19,14 +20,12 @@ __all__ = ["MapConfig", "SimResult", "SynthConfig", "build_town", "generate", "s
 
 
 def __getattr__(name: str) -> Any:  # lazy, so that importing the config stays cheap
+    # import_module, not ``from drivecore.synth import x``: that form looks the name up on this
+    # package first, which comes back here before the submodule exists (endless recursion)
     if name in ("simulate_log", "SimResult"):
-        from drivecore.synth import world
-
-        return getattr(world, name)
+        return getattr(importlib.import_module("drivecore.synth.world"), name)
     if name in ("generate", "synth_main"):
-        from drivecore.synth import generate as gen
-
-        return getattr(gen, name)
+        return getattr(importlib.import_module("drivecore.synth.generate"), name)
     if name == "build_town":
         from drivecore.synth.maps import build_town
 

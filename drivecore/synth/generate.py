@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import threading
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
@@ -36,7 +37,8 @@ def _renderer_available() -> bool:
     return True
 
 
-def _cameras(cfg: SynthConfig) -> list[CameraInfo]:
+def synth_cameras(cfg: SynthConfig) -> list[CameraInfo]:
+    """The camera rig of ``cfg`` (its rig name and image size)."""
     from drivecore.synth.render import RigConfig, make_rig
 
     kw: dict[str, Any] = {}
@@ -72,29 +74,69 @@ def _extras_fn(extras: AgentTracks) -> Callable[[int, int], list[Any]]:
     return at
 
 
+def _render_config(cfg: SynthConfig) -> Any:
+    from drivecore.synth.render import RenderConfig
+
+    return RenderConfig(camera_rate_hz=cfg.camera_hz)
+
+
+# one renderer per thread and rig: its camera models take ~0.3 s to build, and frame tasks of the
+# same rig (often of the same log: the renderer keeps the last prepared logs) reuse it. Per
+# thread, because a renderer keeps the prepared log of the frame it is drawing on itself.
+_RENDERERS = threading.local()
+
+
+def frame_renderer(cfg: SynthConfig) -> Any:
+    """This thread's :class:`~drivecore.synth.render.Renderer` for ``cfg``'s rig and render options.
+
+    Reusing one gives the same bytes as a fresh one: its caches (prepared logs, shapes of
+    render-only objects) hold pure functions of their keys."""
+    from drivecore.synth.render import Renderer
+
+    # the rig and the render options are functions of these fields alone
+    key = repr((cfg.cameras, cfg.image_width, cfg.image_height, cfg.camera_hz))
+    cached: tuple[str, Any] | None = getattr(_RENDERERS, "last", None)
+    if cached is None or cached[0] != key:
+        cached = _RENDERERS.last = (key, Renderer(synth_cameras(cfg), _render_config(cfg)))
+    return cached[1]
+
+
+def camera_frame_count(res: SimResult, cfg: SynthConfig) -> int:
+    """Number of camera frames :func:`render_images` renders for ``res`` (the rate grid of
+    ``cfg.camera_hz`` over the recorded ego track)."""
+    from drivecore.synth.render import camera_step_indices
+
+    return len(camera_step_indices(res.recorded.ego.t_ns, cfg.camera_hz))
+
+
 def render_images(
-    res: SimResult, cfg: SynthConfig
+    res: SimResult, cfg: SynthConfig, frames: tuple[int, int] | None = None
 ) -> tuple[list[CameraInfo], dict[tuple[str, int], bytes], dict[str, Any]]:
     """Render the recorded log's cameras (true light states, hidden objects drawn).
 
-    Returns (cameras, {(camera, t_ns): jpeg bytes}, per-frame visibility)."""
-    from drivecore.synth.render import RenderConfig, render_log
+    ``frames = (k0, k1)`` renders only camera frames ``k0 <= k < k1`` (of
+    :func:`camera_frame_count`); every frame depends only on the log and its own time, so the
+    ranges of a split give, together, the bytes of the whole log.
 
-    cams = _cameras(cfg)
-    rcfg = RenderConfig(camera_rate_hz=cfg.camera_hz)
+    Returns (cameras, {(camera, t_ns): jpeg bytes}, per-frame visibility)."""
+    from drivecore.synth.render import render_log
+
+    r = frame_renderer(cfg)
     images: dict[tuple[str, int], bytes] = {}
     visibility: dict[str, Any] = {}
     for t_ns, fr in render_log(
         res.recorded,
-        cams,
-        rcfg,
+        r.cameras,
+        r.cfg,
         extras_per_step=_extras_fn(res.render_extras),
         light_states=res.truth.traffic_lights,
+        renderer=r,
+        frames=frames,
     ):
         for cam, data in fr.images.items():
             images[(cam, t_ns)] = data
         visibility[str(t_ns)] = fr.visibility
-    return cams, images, visibility
+    return list(r.cameras), images, visibility
 
 
 def _tags(log_obj: Log) -> list[Any]:
@@ -103,6 +145,27 @@ def _tags(log_obj: Log) -> list[Any]:
     except ImportError:
         return []
     return list(detect_scenario_tags(log_obj))
+
+
+def assemble_log(res: SimResult, cams: Sequence[CameraInfo], images: dict[tuple[str, int], bytes]) -> Log:
+    """The log to write: the recorded tracks, the rig, the images (time, then camera order) and
+    the scenario tags."""
+    size = {c.name: (c.width, c.height) for c in cams}
+    recs = [
+        ImageRecord(cam, t, "jpeg", size[cam][0], size[cam][1], data)
+        for (cam, t), data in sorted(images.items(), key=lambda kv: (kv[0][1], kv[0][0]))
+    ]
+    return Log(
+        meta=res.recorded.meta,
+        ego=res.recorded.ego,
+        agents=res.recorded.agents,
+        map=res.recorded.map,
+        route=res.recorded.route,
+        traffic_lights=res.recorded.traffic_lights,
+        cameras=list(cams),
+        images=recs,
+        tags=_tags(res.recorded),
+    )
 
 
 def build_log(
@@ -115,29 +178,7 @@ def build_log(
     cams: list[CameraInfo] = []
     if render and _renderer_available():
         cams, images, visibility = render_images(res, cfg)
-    recs = [
-        ImageRecord(
-            cam,
-            t,
-            "jpeg",
-            next(c.width for c in cams if c.name == cam),
-            next(c.height for c in cams if c.name == cam),
-            data,
-        )
-        for (cam, t), data in sorted(images.items(), key=lambda kv: (kv[0][1], kv[0][0]))
-    ]
-    out = Log(
-        meta=res.recorded.meta,
-        ego=res.recorded.ego,
-        agents=res.recorded.agents,
-        map=res.recorded.map,
-        route=res.recorded.route,
-        traffic_lights=res.recorded.traffic_lights,
-        cameras=cams,
-        images=recs,
-        tags=_tags(res.recorded),
-    )
-    return res, out, images, visibility
+    return res, assemble_log(res, cams, images), images, visibility
 
 
 def generate(

@@ -493,19 +493,27 @@ def render_log(
     progress: Callable[[int, int], None] | None = None,
     light_states: TrafficLightStates | None = None,
     renderer: Renderer | None = None,
+    frames: tuple[int, int] | None = None,
 ) -> Iterator[tuple[int, FrameRender]]:
     """Render ``log`` at ``cfg.camera_rate_hz``; yields ``(t_ns, FrameRender)`` in time order.
 
     ``cameras`` default to the log's own, else nuPlan's rig. ``extras_per_step`` maps a frame's
     ``t_ns`` to render-only objects, or is a callable ``(t_index, t_ns) -> objects``.
     ``light_states`` replaces ``log.traffic_lights`` as the lights' truth. ``progress(done,
-    total)`` is called after each frame.
+    total)`` is called after each frame. ``frames = (k0, k1)`` renders only the camera frames
+    ``k0 <= k < k1`` of the rate grid (a frame depends on the log and its own time alone, so a
+    log split into frame ranges renders the same bytes); ``progress`` then counts within it.
     """
     cfg = cfg or RenderConfig()
     cams = list(cameras) if cameras else list(getattr(log, "cameras", []) or [])
     r = renderer or Renderer(cams or None, cfg)
     r.prepare(log)
     steps = camera_step_indices(log.ego.t_ns, cfg.camera_rate_hz)
+    if frames is not None:
+        k0, k1 = frames
+        if not 0 <= k0 <= k1 <= len(steps):
+            raise IndexError(f"frames {frames} outside the {len(steps)} camera frames")
+        steps = steps[k0:k1]
     for k, ti in enumerate(steps):
         t_ns = int(log.ego.t_ns[ti])
         extras: Sequence[RenderObject] = ()
