@@ -45,24 +45,34 @@ def _summary(res: Any, data: list[str], steps: int) -> dict[str, Any]:
     return out
 
 
+def _stage_config(
+    stage: int, variant: str, steps: int, batch_size: int, seed: int, **init: str | None
+) -> Any:
+    """The demo's training config for one stage: AdamW at 1e-3 (2e-4 for the joint stage 3, which
+    starts from trained weights) with a 10% warm-up; ``init`` names the checkpoints it starts from."""
+    from planner.train.config import TrainConfig
+
+    return TrainConfig(
+        stage=stage,
+        variant=variant,
+        steps=steps,
+        batch_size=batch_size,
+        lr=2e-4 if stage == 3 else 1e-3,
+        seed=seed,
+        warmup_steps=max(1, steps // 10),
+        **init,
+    )
+
+
 def _run_stage0(args: tuple[Path, Path, str, int, int, int]) -> tuple[dict[str, Any], list[float]]:
     """Stage 0 (the real-time planner alone) on the planner cache."""
     import torch
 
-    from planner.train.config import TrainConfig
     from planner.train.loop import train
 
     cache, folder, variant, steps, batch_size, seed = args
     torch.set_num_threads(1)
-    cfg = TrainConfig(
-        stage=0,
-        variant=variant,
-        steps=steps,
-        batch_size=batch_size,
-        lr=1e-3,
-        seed=seed,
-        warmup_steps=max(1, steps // 10),
-    )
+    cfg = _stage_config(0, variant, steps, batch_size, seed)
     res = train(
         cfg,
         _train_source(cache),
@@ -81,7 +91,6 @@ def _run_vlm_stages(
     dataset exists); returns their summaries, loss curves and the last VLM checkpoint."""
     import torch
 
-    from planner.train.config import TrainConfig
     from planner.train.data import MixedSource
     from planner.train.loop import train
 
@@ -94,15 +103,7 @@ def _run_vlm_stages(
     rs = _train_source(reasoning) if reasoning is not None and steps > 0 else None
     if dv is not None:
         # the paper's 2e-5 is for a pretrained 7B LLM; a random tiny one needs more
-        s1 = TrainConfig(
-            stage=1,
-            variant=variant,
-            steps=steps,
-            batch_size=batch,
-            lr=1e-3,
-            seed=seed,
-            warmup_steps=max(1, steps // 10),
-        )
+        s1 = _stage_config(1, variant, steps, batch, seed)
         r1 = train(
             s1,
             dv,
@@ -115,10 +116,7 @@ def _run_vlm_stages(
         curves["stage1"] = [round(float(x), 4) for x in r1.losses]
         init_vlm = str(r1.run_dir / "final")
     if rs is not None:
-        s2 = TrainConfig(
-            stage=2, variant=variant, steps=steps, batch_size=batch, lr=1e-3, seed=seed,
-            warmup_steps=max(1, steps // 10), init_vlm=init_vlm,
-        )  # fmt: skip
+        s2 = _stage_config(2, variant, steps, batch, seed, init_vlm=init_vlm)
         mixed = MixedSource([rs], [dv] if dv is not None else [], s2.drivevqa_share, seed)
         names = [str(reasoning)] + ([str(drivevqa)] if dv is not None else [])
         r2 = train(s2, mixed, folder / "stage2", data_names=names, quiet=True)
@@ -166,23 +164,14 @@ def _run_stage3(
     in a thread (see :func:`planner.train.loop.train`)."""
     import torch
 
-    from planner.train.config import TrainConfig
     from planner.train.loop import train
 
     cache, folder, variant, steps, batch, seed, init_vlm, prefetch = args
     torch.set_num_threads(1)
     src = _train_source(Path(cache))
     val = _open(Path(cache), "val")
-    s3 = TrainConfig(
-        stage=3,
-        variant=variant,
-        steps=steps,
-        batch_size=batch,
-        lr=2e-4,
-        seed=seed,
-        init_planner=str(folder / "stage0" / "final"),
-        init_vlm=init_vlm,
-        warmup_steps=max(1, steps // 10),
+    s3 = _stage_config(
+        3, variant, steps, batch, seed, init_planner=str(folder / "stage0" / "final"), init_vlm=init_vlm
     )
     r3 = train(
         s3, src, folder / "stage3", val_source=val, data_names=[str(cache)], quiet=True, prefetch=prefetch
