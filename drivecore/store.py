@@ -676,21 +676,14 @@ class LogReader:
             for i in range(t.num_rows)
         ]
 
-    @functools.cached_property
-    def _image_pos(self) -> dict[tuple[str, int], tuple[int, int]]:
-        t = self._image_index
-        cams, ts = t.column("camera").to_pylist(), t.column("t_ns").to_pylist()
-        offs, lens = t.column("offset").to_pylist(), t.column("length").to_pylist()
-        return {(c, int(x)): (o, n) for c, x, o, n in zip(cams, ts, offs, lens)}
-
     def image_times(self, camera: str) -> np.ndarray:
         """Sorted timestamps of one camera's images."""
-        return np.asarray(sorted(t for (c, t) in self._image_pos if c == camera), np.int64)
+        return np.asarray(sorted(t for (c, t) in self.image_rows if c == camera), np.int64)
 
     def image_bytes(self, camera: str, t_ns: int) -> bytes:
         """The encoded bytes of one image, read by offset (nothing else is loaded)."""
         try:
-            off, n = self._image_pos[(camera, int(t_ns))]
+            off, n = self.image_rows[(camera, int(t_ns))][:2]
         except KeyError:
             raise KeyError(f"log {self.log_id}: no image for {camera} at t_ns={t_ns}") from None
         with open(self.folder / "images.bin", "rb") as f:

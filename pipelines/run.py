@@ -203,15 +203,20 @@ def _synth_work(store_dir: str, index: int) -> Path:
 def _load_sim(path: Path) -> Any:
     import pickle
 
-    cache = _sim_cache()
-    res = cache.get(str(path))
+    res = _sim_cache().get(str(path))
     if res is None:
         with open(path, "rb") as f:
             # written by this stage's own simulation task, inside this run's folder
             res = pickle.load(f)  # noqa: S301
-        cache.clear()
-        cache[str(path)] = res
+        _remember_sim(path, res)
     return res
+
+
+def _remember_sim(path: Path, res: Any) -> None:
+    """Keep only this simulation in the thread's cache (one log's result is tens of MB)."""
+    cache = _sim_cache()
+    cache.clear()
+    cache[str(path)] = res
 
 
 def _synth_sim_task(args: tuple[dict[str, Any], int, str]) -> int:
@@ -233,8 +238,7 @@ def _synth_sim_task(args: tuple[dict[str, Any], int, str]) -> int:
     else:
         res = simulate_log(cfg, index)
         atomic_write_bytes(path, pickle.dumps(res, protocol=pickle.HIGHEST_PROTOCOL))
-        _sim_cache().clear()
-        _sim_cache()[str(path)] = res  # this worker may get the log's first frames next
+        _remember_sim(path, res)  # this worker may get the log's first frames next
     return camera_frame_count(res, cfg)
 
 
