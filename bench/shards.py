@@ -16,7 +16,6 @@ Prints a table and writes ``bench/results/shards.json``.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import shutil
 import statistics
@@ -121,7 +120,7 @@ def write_plain(out: Path, logs: list, wh: tuple[int, int]) -> tuple[float, floa
             rr["cameras"] = list(NUPLAN_CAMERAS)
             rows_all.append(rr)
         for cam, t_ns, data in images:
-            img_cols["image_id"].append(hashlib.sha256(data).hexdigest())
+            img_cols["image_id"].append(image_id(data))
             img_cols["camera"].append(cam)
             img_cols["log_id"].append(log_id)
             img_cols["t_ns"].append(t_ns)

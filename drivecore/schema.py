@@ -548,7 +548,7 @@ class ImageRecord:
     width: int = 0
     height: int = 0
     data: bytes | None = None
-    sha256: str = ""
+    digest: str = ""  # content id (drivecore.hashing.image_id) of the encoded bytes
 
 
 @dataclass(frozen=True)

@@ -11,16 +11,19 @@ Layout of a store folder::
         lanes.parquet, crosswalks.parquet, stop_lines.parquet, areas.parquet, drivable.parquet
         traffic_lights.parquet
         tags.parquet
-        images.parquet      image index: camera, t_ns, format, size, sha256, offset, length
+        images.parquet      image index: camera, t_ns, format, size, digest, offset, length
         images.bin          the encoded image bytes, concatenated (read by offset on request)
         manifest.json       written last: schema version + sha256 of every file above
-                            (images.bin: sha256 over its images' sha256 digests, see below)
+                            (images.bin: sha256 over its images' digests, see below)
 
-``images.bin`` is covered without hashing its bytes a second time: every image's sha256 is in
-``images.parquet`` (itself hashed in the manifest), and the manifest's ``images_sha256`` is the
-sha256 of those 32-byte digests concatenated in file order. :meth:`LogReader.verify` checks that
-the images tile the file exactly and that each one matches its digest, which proves the same as
-a whole-file hash while the writer touches each image byte for hashing once.
+Each image's ``digest`` is its content id (:func:`drivecore.hashing.image_digest`, XXH3-128, 32
+hex digits): the id datasets refer to it by. ``images.bin`` is covered without hashing its bytes
+a second time: the digests are in ``images.parquet`` (itself hashed in the manifest), and the
+manifest's ``digests_sha256`` is the sha256 of the 16-byte digests concatenated in file order.
+:meth:`LogReader.verify` checks that the images tile the file exactly and that each one matches
+its digest, which proves the same as a whole-file hash while the writer touches each image byte
+for hashing once. Stores written before the switch (column ``sha256``, manifest key
+``images_sha256``, sha256 per image) stay readable and verifiable.
 
 A log folder without ``manifest.json`` is incomplete and invisible to readers; a rerun of the
 write replaces it. Writes are deterministic: the same log gives byte-identical files.
@@ -46,7 +49,7 @@ import pyarrow.parquet as pq
 
 from drivecore.atomic_io import atomic_write_json
 from drivecore.errors import StoreError
-from drivecore.hashing import file_sha256
+from drivecore.hashing import IMAGE_DIGEST, file_sha256, image_digest
 from drivecore.schema import (
     AGENT_STATE_FIELDS,
     CONTROL_FIELDS,
@@ -70,6 +73,7 @@ from drivecore.schema import (
 )
 
 STORE_FORMAT = "drivecore-scene-store"
+DIGEST_BYTES = 16  # XXH3-128
 _PARQUET_KW: dict[str, Any] = {"compression": "zstd", "use_dictionary": False, "write_statistics": False}
 
 
@@ -96,12 +100,16 @@ def _unflat_req(vals: list[float] | None) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 
 
+def _sha256_digest(data: bytes) -> bytes:
+    return hashlib.sha256(data).digest()
+
+
 class _ImageIndex:
     """The image index of one log as compact columns (about 90 bytes per image, no per-image
     Python objects), so a long log's index stays small while its images stream to disk.
 
-    Cameras and formats are stored as small integer codes into name tables; sha256 digests as
-    32 raw bytes each in one bytearray.
+    Cameras and formats are stored as small integer codes into name tables; digests as 16 raw
+    bytes each in one bytearray.
     """
 
     def __init__(self) -> None:
@@ -116,7 +124,7 @@ class _ImageIndex:
         self.height = array("i")
         self.offset = array("q")
         self.length = array("q")
-        self.sha = bytearray()
+        self.digests = bytearray()
         # duplicate check: images of a camera nearly always arrive in time order, so a time past
         # the camera's latest is new without a lookup; an earlier one is searched for in that
         # camera's times (C-level scan of an int64 array)
@@ -156,7 +164,7 @@ class _ImageIndex:
         self.height.append(height)
         self.offset.append(offset)
         self.length.append(n)
-        self.sha += digest
+        self.digests += digest
 
     def table(self) -> pa.Table:
         """The index sorted by (t_ns, camera name), as ``images.parquet`` stores it."""
@@ -172,9 +180,10 @@ class _ImageIndex:
             v = np.frombuffer(a, np_type) if n else np.zeros(0, np_type)
             return pa.array(v, pa_type).take(take)
 
-        hexed = self.sha.hex().encode("ascii")  # 64 hex characters per image, one buffer
-        sha = pa.StringArray.from_buffers(
-            n, pa.py_buffer(np.arange(0, 64 * n + 1, 64, dtype=np.int32)), pa.py_buffer(hexed)
+        hexed = self.digests.hex().encode("ascii")  # 2 * DIGEST_BYTES hex digits per image
+        w = 2 * DIGEST_BYTES
+        digest = pa.StringArray.from_buffers(
+            n, pa.py_buffer(np.arange(0, w * n + 1, w, dtype=np.int32)), pa.py_buffer(hexed)
         )
         return pa.table(
             {
@@ -183,7 +192,7 @@ class _ImageIndex:
                 "format": pa.array(self.fmt_names, pa.string()).take(col(self.fmt, np.int32, pa.int32())),
                 "width": col(self.width, np.int32, pa.int32()),
                 "height": col(self.height, np.int32, pa.int32()),
-                "sha256": sha.take(take),
+                "digest": digest.take(take),
                 "offset": col(self.offset, np.int64, pa.int64()),
                 "length": col(self.length, np.int64, pa.int64()),
             }
@@ -194,7 +203,7 @@ class LogWriter:
     """Streams one log into the store: images are appended to ``images.bin`` as they come, so
     memory does not grow with the log; :meth:`finish` writes the tables and then the manifest.
 
-    Each image is hashed once, while streaming (its sha256 goes to the index, and the manifest
+    Each image is hashed once, while streaming (its digest goes to the index, and the manifest
     covers ``images.bin`` through those digests), so :meth:`finish` never re-reads the image
     file. Writes go to a hidden staging folder that is renamed into place only when complete.
     """
@@ -232,7 +241,9 @@ class LogWriter:
             buf = np.ascontiguousarray(data).reshape(-1).view(np.uint8).data
         else:
             buf = memoryview(data).cast("B")
-        digest = hashlib.sha256(buf).digest()
+        digest = image_digest(buf)
+        # written at once, while the bytes are still in the CPU cache (batching them into
+        # writev calls measured no faster here: the batched bytes are cold when written)
         self._bin.write(buf)
         n = len(buf)
         self._index.add(camera, t, fmt, int(width), int(height), digest, self._offset, n)
@@ -284,7 +295,8 @@ class LogWriter:
             if name == "images.bin":  # covered by the images' digests: the file is not read again
                 entries[name] = {
                     "bytes": self._offset,
-                    "images_sha256": hashlib.sha256(self._index.sha).hexdigest(),
+                    "image_digest": IMAGE_DIGEST,
+                    "digests_sha256": hashlib.sha256(self._index.digests).hexdigest(),
                 }
             else:
                 entries[name] = {"bytes": (d / name).stat().st_size, "sha256": file_sha256(d / name)}
@@ -492,26 +504,32 @@ class LogReader:
     def verify(self) -> None:
         """Check every file against the manifest's sha256; raise naming the first corrupt file.
 
-        ``images.bin`` (manifest key ``images_sha256``) is checked last, image by image against
-        the already verified ``images.parquet``; stores whose manifest lists a whole-file
-        ``sha256`` for it are checked that way."""
+        ``images.bin`` (manifest key ``digests_sha256``, or ``images_sha256`` in stores of sha256
+        image digests) is checked last, image by image against the already verified
+        ``images.parquet``; stores whose manifest lists a whole-file ``sha256`` for it are
+        checked that way."""
         files = self.manifest["files"]
-        for name, info in sorted(files.items(), key=lambda kv: ("images_sha256" in kv[1], kv[0])):
+
+        def per_image(info: dict[str, Any]) -> bool:
+            return "digests_sha256" in info or "images_sha256" in info
+
+        for name, info in sorted(files.items(), key=lambda kv: (per_image(kv[1]), kv[0])):
             p = self.folder / name
             if not p.exists():
                 raise StoreError(f"{p}: missing (listed in the manifest)")
             if p.stat().st_size != info["bytes"]:
                 raise StoreError(f"{p}: content does not match the manifest (corrupt or altered)")
-            if "images_sha256" in info:
-                self._verify_images(p, str(info["images_sha256"]))
+            if per_image(info):
+                self._verify_images(p, str(info.get("digests_sha256", info.get("images_sha256"))))
             elif file_sha256(p) != info["sha256"]:
                 raise StoreError(f"{p}: content does not match the manifest (corrupt or altered)")
 
-    def _verify_images(self, path: Path, images_sha256: str) -> None:
+    def _verify_images(self, path: Path, digests_sha256: str) -> None:
         t = self._image_index
         offs = np.asarray(t.column("offset").to_numpy(), np.int64)
         lens = np.asarray(t.column("length").to_numpy(), np.int64)
-        shas = t.column("sha256").to_pylist()
+        ids = t.column(self._digest_column).to_pylist()
+        digest_of = image_digest if self._digest_column == "digest" else _sha256_digest
         order = np.argsort(offs, kind="stable")
         bad = StoreError(f"{path}: content does not match the manifest (corrupt or altered)")
         # the images must tile the file exactly: no gap, no overlap, nothing after the last
@@ -526,11 +544,11 @@ class LogReader:
         whole = hashlib.sha256()
         with open(path, "rb") as f:
             for i in order:
-                digest = hashlib.sha256(f.read(int(lens[i]))).digest()
-                if digest.hex() != shas[i]:
+                digest = digest_of(f.read(int(lens[i])))
+                if digest.hex() != ids[i]:
                     raise bad
                 whole.update(digest)
-        if whole.hexdigest() != images_sha256:
+        if whole.hexdigest() != digests_sha256:
             raise bad
 
     @functools.cached_property
@@ -660,9 +678,15 @@ class LogReader:
         return self._table("images.parquet")
 
     @functools.cached_property
+    def _digest_column(self) -> str:
+        """``digest`` (XXH3-128 content ids); ``sha256`` in stores written before the switch."""
+        return "digest" if "digest" in self._image_index.column_names else "sha256"
+
+    @functools.cached_property
     def images(self) -> list[ImageRecord]:
         t = self._image_index
-        cols = {c: t.column(c).to_pylist() for c in ("camera", "t_ns", "format", "width", "height", "sha256")}
+        names = ("camera", "t_ns", "format", "width", "height", self._digest_column)
+        cols = {c: t.column(c).to_pylist() for c in names}
         return [
             ImageRecord(
                 cols["camera"][i],
@@ -671,7 +695,7 @@ class LogReader:
                 cols["width"][i],
                 cols["height"][i],
                 None,
-                cols["sha256"][i],
+                cols[self._digest_column][i],
             )
             for i in range(t.num_rows)
         ]
@@ -727,17 +751,17 @@ class LogReader:
     # ---------------------------------------------------------------- bulk image reads
     @functools.cached_property
     def image_rows(self) -> dict[tuple[str, int], tuple[int, int, str, str, int, int]]:
-        """The image index by (camera, t_ns): (offset, length, sha256 hex, format, width,
-        height); offset and length in bytes into ``images.bin``, width and height in pixels."""
+        """The image index by (camera, t_ns): (offset, length, content id (hex digest), format,
+        width, height); offset and length in bytes into ``images.bin``, width and height in pixels."""
         t = self._image_index
         cols = [
             t.column(c).to_pylist()
-            for c in ("camera", "t_ns", "offset", "length", "sha256", "format", "width", "height")
+            for c in ("camera", "t_ns", "offset", "length", self._digest_column, "format", "width", "height")
         ]
         return {(c, int(x)): (o, n, s, f, w, h) for c, x, o, n, s, f, w, h in zip(*cols)}
 
     def check_image_index(self) -> None:
-        """Cheap integrity check before trusting the index's sha256 digests as image ids:
+        """Cheap integrity check before trusting the index's digests as image ids:
         ``images.parquet`` must hash to the manifest's sha256 (a small file) and ``images.bin``
         must have the manifest's size. The image bytes themselves are not rehashed (their
         digests were taken by the store writer from the bytes it wrote; :meth:`verify` rehashes

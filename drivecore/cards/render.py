@@ -227,7 +227,9 @@ def render_card_from_manifest(
             )
             + "\n"
         )
-    parts.append("Images per camera (each encoded image stored once, content-addressed by sha256):\n")
+    parts.append(
+        "Images per camera (each encoded image stored once, content-addressed by their XXH3-128 digest):\n"
+    )
     parts.append(_table(["camera", "images"], list(stats["images_per_camera"].items())) + "\n")
     cols = m["columns"]
     parts.append("Columns:\n")

@@ -29,9 +29,16 @@ from pathlib import Path
 from typing import Any
 
 from drivecore.errors import SourceError
+from drivecore.ingest.pb_image import compressed_image_reader
 from drivecore.ingest.profiles import Profile, builtin_profiles, load_profile
 from drivecore.ingest.registry import IngestOptions, IngestReport, register_source
-from drivecore.ingest.ros_common import LogAssembler, dispatch, handler_for, needs_decode
+from drivecore.ingest.ros_common import (
+    LogAssembler,
+    dispatch,
+    handler_for,
+    needs_decode,
+    wire_image_handler,
+)
 from drivecore.store import SceneStore
 
 logger = logging.getLogger(__name__)
@@ -187,7 +194,16 @@ def read_mcap(
                     a.warn(f"{ch.topic}: no reader for message type {typ!r}; skipped")
                     r = ("unknown_type", f"unknown_type:{typ}")
                 else:
-                    dec = decoders.get(schema, ch.message_encoding)
+                    wire = (
+                        compressed_image_reader(schema.name, schema.data)
+                        if role == "camera_image" and ch.message_encoding == "protobuf" and schema is not None
+                        else None
+                    )
+                    if wire is not None:  # images off the wire, no copy (pb_image)
+                        handler = wire_image_handler
+                        dec = wire
+                    else:
+                        dec = decoders.get(schema, ch.message_encoding)
                     if dec is None:
                         err = decoders.errors.get((ch.schema_id, ch.message_encoding), "unsupported encoding")
                         a.warn(f"{ch.topic}: cannot decode {ch.message_encoding}/{typ} ({err}); skipped")

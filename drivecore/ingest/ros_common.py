@@ -215,7 +215,7 @@ def _points(pts: Any) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 
 
-def image_format(data: bytes, declared: str) -> str | None:
+def image_format(data: bytes | memoryview, declared: str) -> str | None:
     """'jpeg' / 'png' from the magic bytes, else from the declared format; None if unsupported."""
     if data[:2] == b"\xff\xd8":
         return "jpeg"
@@ -229,7 +229,7 @@ def image_format(data: bytes, declared: str) -> str | None:
     return None
 
 
-def image_size(data: bytes, fmt: str) -> tuple[int, int]:
+def image_size(data: bytes | memoryview, fmt: str) -> tuple[int, int]:
     """(width, height) from a JPEG SOF or PNG IHDR header; (0, 0) when not found."""
     if fmt == "png" and len(data) >= 24 and data[12:16] == b"IHDR":
         return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
@@ -252,13 +252,13 @@ def image_size(data: bytes, fmt: str) -> tuple[int, int]:
     return 0, 0
 
 
-def _jpeg_header_ok(data: bytes) -> bool:
+def _jpeg_header_ok(data: bytes | memoryview) -> bool:
     """SOI, then marker segments each starting with 0xFF and fitting in the data, a SOF with a
     non-zero width and height, and SOS (where the header ends). Reads the header only."""
     return _jpeg_header_end(data) > 0
 
 
-def _jpeg_header_end(data: bytes) -> int:
+def _jpeg_header_end(data: bytes | memoryview) -> int:
     """Where the SOS segment of a well-formed JPEG header ends (see :func:`_jpeg_header_ok`);
     0 when the header is not well formed. Only ``data[:end]`` decides the result."""
     n, i, sof = len(data), 2, False
@@ -288,16 +288,16 @@ def _jpeg_header_end(data: bytes) -> int:
     return 0
 
 
-def image_structure_ok(data: bytes, fmt: str) -> bool:
+def image_structure_ok(data: bytes | memoryview, fmt: str) -> bool:
     """Cheap structural check of encoded image bytes (no pixel decoding)."""
     if fmt == "jpeg":
-        return data[:2] == b"\xff\xd8" and b"\xff\xd9" in data[-64:] and _jpeg_header_ok(data)
+        return data[:2] == b"\xff\xd8" and b"\xff\xd9" in bytes(data[-64:]) and _jpeg_header_ok(data)
     if fmt == "png":
-        return data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR" and b"IEND" in data[-16:]
+        return data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR" and b"IEND" in bytes(data[-16:])
     return False
 
 
-def image_decodes(data: bytes) -> bool:
+def image_decodes(data: bytes | memoryview) -> bool:
     """True when OpenCV can decode the image (at 1/8 scale, which is enough to prove it)."""
     import cv2
 
@@ -471,7 +471,10 @@ class LogAssembler:
         if frame_id:
             self.cam_frame.setdefault(camera, frame_id.lstrip("/"))
 
-    def on_image(self, camera: str, t_ns: int, data: bytes, declared: str, frame_id: str) -> None:
+    def on_image(
+        self, camera: str, t_ns: int, data: bytes | memoryview, declared: str, frame_id: str
+    ) -> None:
+        """One encoded image; ``data`` may be a read-only view (it is stored without a copy)."""
         fmt = image_format(data, declared)
         if fmt is None:
             self.count("image_unsupported_format")
@@ -479,12 +482,12 @@ class LogAssembler:
         if self.cameras and camera not in self.cameras:
             return
         hdr = self._jpeg_header.get(camera) if fmt == "jpeg" else None
-        if hdr is not None and data.startswith(hdr):
-            ok = b"\xff\xd9" in data[-64:]  # the rest of image_structure_ok's JPEG check
+        if hdr is not None and data[: len(hdr)] == hdr:
+            ok = b"\xff\xd9" in bytes(data[-64:])  # the rest of image_structure_ok's JPEG check
         else:
             ok = image_structure_ok(data, fmt)
             if ok and fmt == "jpeg":
-                self._jpeg_header[camera] = data[: _jpeg_header_end(data)]
+                self._jpeg_header[camera] = bytes(data[: _jpeg_header_end(data)])
         full = (
             self.verify_images == "all"
             or not ok
@@ -1043,6 +1046,15 @@ def _h_compressed_image(asm: LogAssembler, role: str, cam: str | None, msg: Any,
     )
 
 
+def wire_image_handler(asm: LogAssembler, role: str, cam: str | None, msg: Any, log_t: int) -> None:
+    """:func:`_h_compressed_image` for an image read off the wire by
+    :mod:`drivecore.ingest.pb_image`: ``msg`` is (t_ns, frame_id, data view, format)."""
+    if role != "camera_image":
+        return
+    t, frame, data, fmt = msg
+    asm.on_image(cam or frame or "camera", t if t > 0 else int(log_t), data, fmt, frame)
+
+
 _RAW_ENCODINGS = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "8uc1": 1, "8uc3": 3}
 
 
@@ -1440,6 +1452,7 @@ __all__ = [
     "LogAssembler",
     "dispatch",
     "fget",
+    "wire_image_handler",
     "handler_for",
     "image_decodes",
     "image_format",

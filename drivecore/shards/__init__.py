@@ -9,7 +9,7 @@ Layout of a dataset folder::
       train-00000.parquet ...    sample shards ``{split}-{index:05d}.parquet``, bounded by rows
       val-00000.parquet          and bytes; rows sorted by (split, log_id, sample_id)
       images/images-00000.parquet  the content-addressed image store, one file per log (log-id
-                                 order): image_id (sha256 of the encoded bytes), camera, log_id,
+                                 order): image_id (XXH3-128 hex of the encoded bytes), camera, log_id,
                                  t_ns, width, height, format, data; every image stored once
       .parts/                    only while writing (per-log parts, merge plan); removed at the end
 

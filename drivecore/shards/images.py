@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-import hashlib
 import struct
 from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
+
+from drivecore.hashing import image_id as image_id  # re-exported: the shards API names it
 
 IMAGE_SCHEMA = pa.schema(
     [
@@ -21,11 +22,6 @@ IMAGE_SCHEMA = pa.schema(
         pa.field("data", pa.binary(), nullable=False),
     ]
 )
-
-
-def image_id(data: bytes | memoryview) -> str:
-    """Content id of an encoded image: the sha256 hex of its bytes."""
-    return hashlib.sha256(data).hexdigest()
 
 
 @dataclass(frozen=True)

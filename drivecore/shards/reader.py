@@ -20,7 +20,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from drivecore.hashing import rng_for
+from drivecore.hashing import image_id_matches, rng_for
 from drivecore.shards.columns import ColumnDecoder, DecodedBlock
 from drivecore.shards.errors import CorruptShardError, ShardError
 from drivecore.shards.images import ImageMeta, decode
@@ -169,7 +169,7 @@ class ImageStore:
                     raw = bytes.fromhex(prefixes)
                 except ValueError as e:
                     path = self._set.root / self._set.recs[i]["path"]
-                    raise CorruptShardError(path, "image ids are not sha256 hex digests") from e
+                    raise CorruptShardError(path, "image ids are not hex digests") from e
                 if len(raw) != 8 * len(col):
                     raise CorruptShardError(self._set.root / self._set.recs[i]["path"], "short image ids")
                 key_parts.append(np.frombuffer(raw, dtype=">u8").astype(np.uint64))
@@ -186,7 +186,7 @@ class ImageStore:
         return self._keys, self._loc
 
     def _find(self, iid: str) -> tuple[int, int] | None:
-        if not isinstance(iid, str) or len(iid) != 64:
+        if not isinstance(iid, str) or len(iid) not in (32, 64):  # XXH3-128 ids; sha256 in old datasets
             return None
         try:
             k = np.uint64(int(iid[:16], 16))
@@ -240,10 +240,10 @@ class ImageStore:
         )
 
     def bytes(self, iid: str) -> bytes:
-        """The encoded bytes; their sha256 is checked against the id (names the shard if not)."""
+        """The encoded bytes; their content id is checked against ``iid`` (names the shard if not)."""
         g, j = self._locate(iid)
         data: bytes = self._group(g).column("data")[j].as_py()
-        if hashlib.sha256(data).hexdigest() != iid:
+        if not image_id_matches(data, iid):
             i, _ = self._set.index()[1][g]
             raise CorruptShardError(
                 self._set.root / self._set.recs[i]["path"], f"image {iid[:16]}... altered"

@@ -3,7 +3,6 @@ earlier log, store fingerprints from the log manifests, the C-encoder canonical 
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +12,7 @@ from hypothesis import strategies as st
 
 import drivecore.shards.writer as writer_mod
 from drivecore.errors import StoreError
+from drivecore.hashing import image_id
 from drivecore.schema import CameraInfo
 from drivecore.shards import open_dataset, read_manifest, verify_dataset
 from drivecore.shards.errors import ShardError
@@ -79,7 +79,7 @@ def test_store_images_ids_from_the_index_and_same_bytes_as_add_image(
     fast = make_writer(tmp_path / "fast", cameras=CAMS2, splits={"train": 1.0})
     with fast.log("log-000") as lw:
         ids = lw.add_store_images(reader, refs, {"CAM_F0": (32, 24), "CAM_R0": (32, 24)})
-        assert ids == ids_ref == [hashlib.sha256(b).hexdigest() for b in got]
+        assert ids == ids_ref == [image_id(b) for b in got]
         lw.add(_row("s", ids[:2][::-1]))
     fast.finalize()
     a, b = _files(tmp_path / "ref"), _files(tmp_path / "fast")
@@ -111,7 +111,7 @@ def test_images_left_to_an_earlier_log_give_the_same_dataset_without_a_rewrite(
 ) -> None:
     store, images = _store(tmp_path, n_logs=3, shared_first=True)
     readers = [LogReader(store / f"log-{k:03d}") for k in range(3)]
-    shared_id = hashlib.sha256(images[0][0][2]).hexdigest()
+    shared_id = image_id(images[0][0][2])
 
     def write(out: Path, declare: bool) -> None:
         w = make_writer(out, cameras=CAMS2, splits={"train": 1.0})
@@ -153,7 +153,7 @@ def test_image_left_to_a_missing_log_is_an_error(tmp_path: Path) -> None:
     r = LogReader(store / "log-001")
     w = make_writer(tmp_path / "ds", cameras=CAMS2, splits={"train": 1.0})
     with w.log(r.log_id) as lw:
-        lw.stored_elsewhere([hashlib.sha256(images[0][0][2]).hexdigest()])
+        lw.stored_elsewhere([image_id(images[0][0][2])])
         ids = lw.add_store_images(r, [(c, t) for c, t, _ in images[1]])
         lw.add(_row("x", ids[:2]))
     with pytest.raises(ShardError, match="earlier log"):

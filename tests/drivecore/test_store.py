@@ -146,7 +146,8 @@ def test_image_file_corruption_is_named_without_a_whole_file_hash(tmp_path: Path
     SceneStore(tmp_path).write(log)
     folder = tmp_path / log.log_id
     manifest = json.loads((folder / "manifest.json").read_text())
-    assert "images_sha256" in manifest["files"]["images.bin"]
+    assert manifest["files"]["images.bin"]["image_digest"] == "xxh3-128"
+    assert "digests_sha256" in manifest["files"]["images.bin"]
     good = (folder / "images.bin").read_bytes()
     flipped = bytearray(good)
     flipped[len(good) // 3] ^= 0x01
@@ -180,13 +181,13 @@ def test_manifest_with_whole_file_sha256_still_verifies(tmp_path: Path) -> None:
 
 
 def test_writer_takes_buffers_and_refuses_duplicates_out_of_order(tmp_path: Path) -> None:
-    import hashlib
+    import xxhash
 
     log = straight_road_log(n_steps=10)
     w = SceneStore(tmp_path).writer(log.log_id)
     a = np.arange(50, dtype=np.uint8)
     rec = w.add_image("CAM_F0", 300, a)  # a uint8 array: written without a copy
-    assert rec.sha256 == hashlib.sha256(a.tobytes()).hexdigest()
+    assert rec.digest == xxhash.xxh3_128_hexdigest(a.tobytes())  # the library's own hex form
     w.add_image("CAM_F0", 100, memoryview(b"early"))  # out of order: still accepted
     w.add_image("CAM_B0", 100, bytearray(b"other camera, same time"))
     for cam, t in (("CAM_F0", 300), ("CAM_F0", 100), ("CAM_B0", 100)):
@@ -257,3 +258,47 @@ def test_image_file_synced_before_the_manifest_and_sync_errors_raised(tmp_path: 
         w.finish(log)
     w.abort()
     assert store.log_ids() == [] and store.incomplete() == []
+
+
+def test_store_of_sha256_image_ids_still_reads_and_verifies(tmp_path: Path) -> None:
+    """Stores written before the switch to XXH3-128 have a ``sha256`` index column and the
+    manifest key ``images_sha256``: their ids come through unchanged and verify still checks
+    each image against its sha256."""
+    import hashlib
+    import json
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from drivecore.hashing import file_sha256
+
+    log = _log_with_images()
+    SceneStore(tmp_path).write(log)
+    folder = tmp_path / log.log_id
+    t = pq.read_table(folder / "images.parquet")
+    blob = (folder / "images.bin").read_bytes()
+    offs, lens = t.column("offset").to_pylist(), t.column("length").to_pylist()
+    digests = [hashlib.sha256(blob[o : o + n]).digest() for o, n in zip(offs, lens)]
+    i = t.column_names.index("digest")
+    t = t.set_column(i, "sha256", pa.array([d.hex() for d in digests]))
+    pq.write_table(t, folder / "images.parquet")
+    m = json.loads((folder / "manifest.json").read_text())
+    order = sorted(range(len(offs)), key=lambda k: offs[k])
+    whole = hashlib.sha256(b"".join(digests[k] for k in order)).hexdigest()
+    m["files"]["images.bin"] = {"bytes": len(blob), "images_sha256": whole}
+    m["files"]["images.parquet"] = {
+        "bytes": (folder / "images.parquet").stat().st_size,
+        "sha256": file_sha256(folder / "images.parquet"),
+    }
+    (folder / "manifest.json").write_text(json.dumps(m))
+
+    r = SceneStore(tmp_path).open(log.log_id)
+    r.verify()
+    r.check_image_index()
+    assert [im.digest for im in r.images] == [d.hex() for d in digests]
+    assert {v[2] for v in r.image_rows.values()} == {d.hex() for d in digests}
+    bad = bytearray(blob)
+    bad[offs[0]] ^= 0xFF
+    (folder / "images.bin").write_bytes(bytes(bad))
+    with pytest.raises(StoreError, match="images.bin"):
+        SceneStore(tmp_path).open(log.log_id).verify()
