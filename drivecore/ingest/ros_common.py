@@ -182,7 +182,7 @@ def _quat_wxyz(q: Any) -> np.ndarray:
     return np.array([fget(q, "w", 1.0), fget(q, "x", 0.0), fget(q, "y", 0.0), fget(q, "z", 0.0)], np.float64)
 
 
-def _yaw(q_wxyz: np.ndarray) -> float:
+def _yaw(q_wxyz: np.ndarray | tuple[float, float, float, float]) -> float:
     """Heading of a quaternion (NaN for a non-finite or zero one, so the pose is dropped)."""
     # plain floats: numpy scalar arithmetic costs ~10x more per call, and this runs per pose
     w, x, y, z = (float(v) for v in q_wxyz)
@@ -411,7 +411,7 @@ class LogAssembler:
         parent: str,
         child: str,
         xyz: tuple[float, float, float],
-        q_wxyz: np.ndarray,
+        q_wxyz: np.ndarray | tuple[float, float, float, float],
         static: bool,
     ) -> None:
         parent, child = parent.lstrip("/"), child.lstrip("/")
@@ -421,9 +421,10 @@ class LogAssembler:
         if child in self.static_tf:
             return
         # any other transform is treated as a fixed mounting (sensor extrinsics)
-        if all(np.isfinite(xyz)) and np.all(np.isfinite(q_wxyz)) and np.linalg.norm(q_wxyz) > 0:
+        q = np.asarray(q_wxyz, np.float64)
+        if all(np.isfinite(xyz)) and np.all(np.isfinite(q)) and np.linalg.norm(q) > 0:
             t = np.eye(4)
-            t[:3, :3] = matrix_from_quat_wxyz(q_wxyz)
+            t[:3, :3] = matrix_from_quat_wxyz(q)
             t[:3, 3] = xyz
             self.static_tf[child] = (parent, t)
 
@@ -519,44 +520,56 @@ class LogAssembler:
     def on_objects(self, t_ns: int, frame: str, rows: list[dict[str, Any]]) -> None:
         """``rows``: id, type (AgentType), x, y, z, yaw, length, width, height and optional world
         velocity vx, vy (None: estimated from positions). ``frame``: world or ego frame."""
-        self.agent_times.append(t_ns)
-        in_ego = 1.0 if frame.lstrip("/") in self.profile.ego_frames else 0.0
-        t = int(t_ns)
-        isfinite, nan, obs = math.isfinite, math.nan, self.agent_obs
+        nan = math.nan
+        tuples: list[tuple[Any, ...]] = []
         for r in rows:
-            # read in this order, stopping at the first non-finite value (runs per object)
+            # read in this order, stopping at the first non-finite value (a pose that is not
+            # finite drops the object, whatever its other fields hold)
             x = float(r["x"])
-            y = z = yaw = nan
-            if isfinite(x):
-                y = float(r["y"])
-                if isfinite(y):
-                    z = float(r["z"])
-                    if isfinite(z):
-                        yaw = float(r["yaw"])
-            if not isfinite(yaw):  # finite only when x, y and z are
-                self.count("agent_pose_nonfinite")
+            if not math.isfinite(x):
+                tuples.append((None, 0.0, nan, nan, nan, nan, nan, nan, nan, nan, nan))
+                continue
+            y = float(r["y"])
+            z = float(r["z"]) if math.isfinite(y) else nan
+            yaw = float(r["yaw"]) if math.isfinite(z) else nan
+            if not math.isfinite(yaw):
+                tuples.append((None, 0.0, nan, nan, nan, nan, nan, nan, nan, nan, nan))
                 continue
             vx, vy = r.get("vx"), r.get("vy")
-            aid = str(r["id"])
-            track = obs.get(aid)
-            if track is None:
-                track = obs[aid] = (array("q"), array("d"))
-            track[0].append(t)
-            track[1].extend(
+            tuples.append(
                 (
+                    str(r["id"]),
+                    float(int(r["type"])),
                     x,
                     y,
                     z,
                     yaw,
-                    nan if vx is None else float(vx),
-                    nan if vy is None else float(vy),
                     float(r["length"]),
                     float(r["width"]),
                     float(r["height"]),
-                    float(int(r["type"])),
-                    in_ego,
+                    nan if vx is None else float(vx),
+                    nan if vy is None else float(vy),
                 )
             )
+        self.on_object_tuples(t_ns, frame, tuples)
+
+    def on_object_tuples(self, t_ns: int, frame: str, rows: list[tuple[Any, ...]]) -> None:
+        """:meth:`on_objects` with each object as a tuple of floats (id first, then type code,
+        x, y, z, yaw, length, width, height, vx, vy; NaN velocity: estimated from positions);
+        an object whose x, y, z or yaw is not finite is dropped and counted."""
+        self.agent_times.append(t_ns)
+        in_ego = 1.0 if frame.lstrip("/") in self.profile.ego_frames else 0.0
+        t = int(t_ns)
+        isfinite, obs = math.isfinite, self.agent_obs
+        for aid, typ, x, y, z, yaw, length, width, height, vx, vy in rows:
+            if aid is None or not (isfinite(x) and isfinite(y) and isfinite(z) and isfinite(yaw)):
+                self.count("agent_pose_nonfinite")
+                continue
+            track = obs.get(aid)
+            if track is None:
+                track = obs[aid] = (array("q"), array("d"))
+            track[0].append(t)
+            track[1].extend((x, y, z, yaw, vx, vy, length, width, height, typ, in_ego))
 
     def on_lights(self, t_ns: int, rows: list[tuple[str, int]]) -> None:
         self.light_msgs += 1
@@ -1128,12 +1141,14 @@ def _h_tf2(asm: LogAssembler, role: str, cam: str | None, msg: Any, log_t: int) 
 def _h_foxglove_tf(asm: LogAssembler, role: str, cam: str | None, msg: Any, log_t: int) -> None:
     items = list(fget(msg, "transforms")) if hasattr(msg, "transforms") else [msg]
     for m in items:
+        # foxglove.FrameTransform (protobuf or CDR): fields read directly, no fget fallbacks
+        tr, rot = m.translation, m.rotation
         asm.on_tf(
             _t(m, log_t),
             str(m.parent_frame_id),
             str(m.child_frame_id),
-            _xyz(m.translation),
-            _quat_wxyz(m.rotation),
+            (float(tr.x), float(tr.y), float(tr.z)),
+            (float(rot.w), float(rot.x), float(rot.y), float(rot.z)),
             role == "tf_static",
         )
 
@@ -1189,7 +1204,9 @@ def _h_autoware_objects(asm: LogAssembler, role: str, cam: str | None, msg: Any,
 
 
 @functools.lru_cache(maxsize=256)
+@functools.lru_cache(maxsize=1024)
 def _parse_type(name: str) -> AgentType:
+    # cached: a recording repeats a handful of category names on every box of every frame
     return AgentType.parse(name)
 
 
@@ -1215,17 +1232,19 @@ def _h_scene_update(asm: LogAssembler, role: str, cam: str | None, msg: Any, log
         return
     rows = []
     frame = asm.profile.world_frames[0]
+    nan = math.nan
     for e in msg.entities:
-        if not e.cubes:
+        cubes = e.cubes
+        if not cubes:
             asm.count("scene_entity_without_cube")
             continue
-        cube = e.cubes[0]
+        cube = cubes[0]
         frame = e.frame_id or frame
         # the three metadata keys read here, the last of a repeated key winning (as in a dict)
         md = e.metadata
         category = vx = vy = None
         for kv in md:
-            key = str(kv.key)
+            key = kv.key
             if key == "category":
                 category = str(kv.value)
             elif key == "vx_mps":
@@ -1235,22 +1254,23 @@ def _h_scene_update(asm: LogAssembler, role: str, cam: str | None, msg: Any, log
         category = category or (md[0].value if md else "")
         pose, size = cube.pose, cube.size
         p, q = pose.position, pose.orientation
+        # the object as on_object_tuples takes it (no per-object dict: this runs per box)
         rows.append(
-            {
-                "id": e.id,
-                "type": _parse_type(category) if category else AgentType.UNKNOWN,
-                "x": float(p.x),
-                "y": float(p.y),
-                "z": float(p.z),
-                "yaw": _yaw4(float(q.w), float(q.x), float(q.y), float(q.z)),
-                "length": size.x,
-                "width": size.y,
-                "height": size.z,
-                "vx": float(vx) if vx is not None else None,
-                "vy": float(vy) if vy is not None else None,
-            }
+            (
+                str(e.id),
+                float(int(_parse_type(category) if category else AgentType.UNKNOWN)),
+                float(p.x),
+                float(p.y),
+                float(p.z),
+                _yaw4(float(q.w), float(q.x), float(q.y), float(q.z)),
+                float(size.x),
+                float(size.y),
+                float(size.z),
+                float(vx) if vx is not None else nan,
+                float(vy) if vy is not None else nan,
+            )
         )
-    asm.on_objects(_t(msg, log_t), frame, rows)
+    asm.on_object_tuples(_t(msg, log_t), frame, rows)
 
 
 def _h_marker_array(asm: LogAssembler, role: str, cam: str | None, msg: Any, log_t: int) -> None:
