@@ -41,8 +41,28 @@ _TYPE = {
 _LANE_STATE = {0: "LANE_STATE_STOP", 1: "LANE_STATE_CAUTION", 2: "LANE_STATE_GO", 3: "LANE_STATE_UNKNOWN"}
 
 
+def _canonical(obj: Any) -> Any:
+    """``obj`` with every plain array viewed with numpy's builtin descriptor of its dtype.
+
+    Pickle writes an array's dtype object by reference (memoized), so equal arrays whose dtype
+    objects differ in identity (an array that came through a pickle from a worker process, or
+    from a Parquet read, has its own) pickle to different bytes; the views make the bytes a
+    function of the values only."""
+    if isinstance(obj, np.ndarray):
+        if obj.dtype.fields is None and obj.dtype.kind != "O":
+            return obj.view(np.dtype(obj.dtype.str))
+        return obj
+    if isinstance(obj, dict):
+        return {k: _canonical(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_canonical(v) for v in obj]
+    if isinstance(obj, tuple):
+        return tuple(_canonical(v) for v in obj)
+    return obj
+
+
 def _dump(obj: Any) -> bytes:
-    return pickle.dumps(obj, protocol=4)
+    return pickle.dumps(_canonical(obj), protocol=4)
 
 
 def log_to_scenario(log: Log) -> dict[str, Any]:

@@ -4,7 +4,8 @@ real-world format or straight into a scene store; and the ``vlmp synth`` command
 ``generate(cfg, out_dir, fmt)`` writes, per log, the recorded log via
 :func:`drivecore.recording.write_log` (``fmt`` in mcap / ros2 / ros1 / nuplan / scenarionet) or
 :class:`drivecore.store.SceneStore` (``fmt == "store"``), plus ``<log_id>.hidden.json`` (what the
-visual-only cues hid). Same config and seed give the same bytes.
+visual-only cues hid). Same config and seed give the same bytes, with any number of
+``workers`` (processes that simulate and render logs; the caller writes them in log order).
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import argparse
 import logging
 import sys
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -181,26 +182,78 @@ def build_log(
     return res, assemble_log(res, cams, images), images, visibility
 
 
+def _built_log(
+    cfg: SynthConfig, log_index: int, render: bool
+) -> tuple[Log, dict[tuple[str, int], bytes], dict[str, Any], dict[str, Any]]:
+    """:func:`build_log` less the simulation state the writer does not need (what a worker
+    process sends back): (log, image bytes, visibility, sidecar)."""
+    res, lg, images, visibility = build_log(cfg, log_index, render)
+    return lg, images, visibility, res.sidecar
+
+
+def _built_logs(
+    cfg: SynthConfig, render: bool, workers: int
+) -> Iterator[tuple[Log, dict[tuple[str, int], bytes], dict[str, Any], dict[str, Any]]]:
+    """The built logs in log order. With ``workers > 1`` they are simulated and rendered in that
+    many processes (each log depends only on the config and its index), at most two per worker
+    in flight so finished logs waiting for their turn stay few; the caller writes them in order,
+    so every output format (some keep a folder-wide index) is written by one process."""
+    if workers <= 1 or cfg.n_logs <= 1:
+        for i in range(cfg.n_logs):
+            yield _built_log(cfg, i, render)
+        return
+    import multiprocessing
+    from collections import deque
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+
+    # forkserver: the workers never inherit a caller's threads or big heap (fork would)
+    ctx = multiprocessing.get_context("forkserver")
+    with ProcessPoolExecutor(max_workers=min(workers, cfg.n_logs), mp_context=ctx) as pool:
+        queue: deque[Any] = deque()
+        nxt = 0
+        try:
+            while nxt < cfg.n_logs or queue:
+                while nxt < cfg.n_logs and len(queue) < 2 * workers:
+                    queue.append(pool.submit(_built_log, cfg, nxt, render))
+                    nxt += 1
+                try:
+                    built = queue.popleft().result()
+                except BrokenProcessPool as e:
+                    raise DriveCoreError(
+                        f"a synth worker process died while building log {nxt - len(queue) - 1} "
+                        "(out of memory?); rerun with fewer --workers"
+                    ) from e
+                yield built
+        finally:  # a failure (or a caller that stops early) does not wait for logs never used
+            for f in queue:
+                f.cancel()
+
+
 def generate(
     cfg: SynthConfig,
     out_dir: str | Path,
     fmt: str = "store",
     progress: bool = True,
     render: bool = True,
+    workers: int = 1,
 ) -> list[Path]:
     """Generate ``cfg.n_logs`` logs into ``out_dir`` in format ``fmt``; returns the paths written.
 
-    Each log also gets ``<log_id>.hidden.json``, the ground truth of what was hidden."""
+    Each log also gets ``<log_id>.hidden.json``, the ground truth of what was hidden. ``workers``
+    processes simulate and render logs in parallel; the output is the same for any number."""
     if fmt not in FORMATS:
         raise DriveCoreError(f"unknown synth format {fmt!r}; known: {', '.join(FORMATS)}")
+    if workers < 1:
+        raise DriveCoreError(f"workers must be at least 1, got {workers}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
     if render and not _renderer_available():
         log.warning("camera renderer not available: logs are written without images")
 
-    def one(i: int) -> None:
-        res, lg, images, visibility = build_log(cfg, i, render)
+    def one(built: tuple[Log, dict[tuple[str, int], bytes], dict[str, Any], dict[str, Any]]) -> None:
+        lg, images, visibility, sidecar = built
 
         def image_bytes(camera: str, t_ns: int) -> bytes:
             return images[(camera, int(t_ns))]
@@ -213,7 +266,7 @@ def generate(
             from drivecore.recording import write_log
 
             written.extend(write_log(lg, image_bytes, fmt, out))
-        side = dict(res.sidecar)
+        side = dict(sidecar)
         side["visibility_of_hidden"] = (
             {
                 t: {
@@ -234,12 +287,12 @@ def generate(
 
         with Progress(transient=False) as bar:
             task = bar.add_task(f"synth -> {fmt}", total=cfg.n_logs)
-            for i in range(cfg.n_logs):
-                one(i)
+            for built in _built_logs(cfg, render, workers):
+                one(built)
                 bar.advance(task)
     else:
-        for i in range(cfg.n_logs):
-            one(i)
+        for built in _built_logs(cfg, render, workers):
+            one(built)
     return written
 
 
@@ -264,6 +317,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--hide-obstacles", action="store_true", help="remove some obstacles from the tracks")
     p.add_argument("--left-hand-traffic", action="store_true")
     p.add_argument("--no-render", action="store_true", help="write logs without camera images")
+    p.add_argument("--workers", type=int, default=1, help="processes simulating and rendering logs")
     p.add_argument("--quiet", action="store_true")
     return p
 
@@ -273,6 +327,8 @@ def synth_main(argv: Sequence[str] | None = None) -> int:
     p = _parser()
     try:
         ns = p.parse_args(list(sys.argv[1:] if argv is None else argv))
+        if ns.workers < 1:
+            raise _ArgError(f"--workers must be at least 1, got {ns.workers}")
         if ns.format not in FORMATS:
             raise _ArgError(f"--format must be one of {', '.join(FORMATS)}, got {ns.format!r}")
         from drivecore.synth.config import MapConfig
@@ -293,7 +349,9 @@ def synth_main(argv: Sequence[str] | None = None) -> int:
     if not ns.quiet:
         logging.basicConfig(level=logging.INFO, format="%(message)s")
     try:
-        paths = generate(cfg, ns.out, ns.format, progress=not ns.quiet, render=not ns.no_render)
+        paths = generate(
+            cfg, ns.out, ns.format, progress=not ns.quiet, render=not ns.no_render, workers=ns.workers
+        )
     except DriveCoreError as e:
         print(f"vlmp synth: error: {e}", file=sys.stderr)
         return 1

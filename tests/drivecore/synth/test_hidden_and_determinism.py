@@ -98,6 +98,7 @@ def test_sidecar_file_matches_hidden_objects(tmp_path: Path) -> None:
         ["--cameras", "fisheye", "--out", "x"],
         ["--duration-s", "-3", "--out", "x"],
         ["--logs", "1"],
+        ["--workers", "0", "--out", "x"],
     ],
 )
 def test_cli_bad_arguments_give_one_clear_line(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
@@ -124,6 +125,18 @@ def test_rendered_output_is_deterministic(tmp_path: Path, fmt: str) -> None:
     generate(cfg, tmp_path / "b", fmt, progress=False)
     ta, tb = _tree_bytes(tmp_path / "a"), _tree_bytes(tmp_path / "b")
     assert ta == tb and any(len(v) > 10_000 for v in ta.values())
+
+
+@pytest.mark.parametrize("fmt", ["store", "mcap", "nuplan", "ros2", "scenarionet"])
+def test_workers_give_the_same_output_as_one_process(tmp_path: Path, fmt: str) -> None:
+    """Logs built in two worker processes are written in log order by the caller: the same
+    files and bytes as one process (scenarionet keeps a folder-wide summary of all logs)."""
+    cfg = SynthConfig(seed=4, n_logs=3, duration_s=2.0)
+    one = generate(cfg, tmp_path / "one", fmt, progress=False, render=False)
+    two = generate(cfg, tmp_path / "two", fmt, progress=False, render=False, workers=2)
+    assert [p.relative_to(tmp_path / "one") for p in one] == [p.relative_to(tmp_path / "two") for p in two]
+    ta, tb = _tree_bytes(tmp_path / "one"), _tree_bytes(tmp_path / "two")
+    assert ta == tb and len([k for k in ta if k.endswith(".hidden.json")]) == 3
 
 
 def test_cli_unwritable_output_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
