@@ -75,12 +75,24 @@ from drivecore.schema import (
 STORE_FORMAT = "drivecore-scene-store"
 DIGEST_BYTES = 16  # XXH3-128
 _PARQUET_KW: dict[str, Any] = {"compression": "zstd", "use_dictionary": False, "write_statistics": False}
+# Tables smaller than this are written uncompressed: zstd saves nothing worth having on a few
+# kilobytes and sets up a compressor per column (half the cost of writing such a file).
+_COMPRESS_MIN_BYTES = 64 << 10
 
 
-def _write_table(path: Path, table: pa.Table) -> None:
-    tmp = path.with_name(f".tmp-{path.name}")
-    pq.write_table(table, tmp, **_PARQUET_KW)
-    os.replace(tmp, path)
+def _write_table(path: Path, table: pa.Table) -> str:
+    """Write ``table`` as Parquet at ``path`` (inside a log's staging folder, which is renamed
+    into place whole) and return the sha256 of the bytes written, so the manifest needs no
+    re-read. Encoded in memory first: one plain file write, no filesystem layer per file."""
+    kw = dict(_PARQUET_KW)
+    if table.nbytes < _COMPRESS_MIN_BYTES:
+        kw["compression"] = "none"
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink, **kw)
+    data = sink.getvalue()
+    with open(path, "wb") as f:
+        f.write(memoryview(data))
+    return hashlib.sha256(memoryview(data)).hexdigest()
 
 
 def _flat(poly: np.ndarray | None) -> list[float] | None:
@@ -277,12 +289,15 @@ class LogWriter:
         syncer.start()
         try:
             d = self.stage
-            _write_ego(d / "ego.parquet", log.ego)
-            _write_agents(d, log.agents)
-            _write_map(d, log.map)
-            _write_lights(d / "traffic_lights.parquet", log.traffic_lights)
-            _write_tags(d / "tags.parquet", log.tags)
-            _write_table(d / "images.parquet", self._index.table())
+            tables = {
+                "ego.parquet": _ego_table(log.ego),
+                **_agent_tables(log.agents),
+                **_map_tables(log.map),
+                "traffic_lights.parquet": _lights_table(log.traffic_lights),
+                "tags.parquet": _tags_table(log.tags),
+                "images.parquet": self._index.table(),
+            }
+            digests = {name: _write_table(d / name, t) for name, t in tables.items()}
         finally:
             syncer.join()
             self._bin.close()
@@ -299,7 +314,8 @@ class LogWriter:
                     "digests_sha256": hashlib.sha256(self._index.digests).hexdigest(),
                 }
             else:
-                entries[name] = {"bytes": (d / name).stat().st_size, "sha256": file_sha256(d / name)}
+                digest = digests[name] if name in digests else file_sha256(d / name)
+                entries[name] = {"bytes": (d / name).stat().st_size, "sha256": digest}
         manifest = {
             "format": STORE_FORMAT,
             "schema_version": SCHEMA_VERSION,
@@ -352,7 +368,7 @@ def _meta_record(log: Log, n_images: int) -> dict[str, Any]:
     }
 
 
-def _write_ego(path: Path, ego: EgoTrack) -> None:
+def _ego_table(ego: EgoTrack) -> pa.Table:
     cols: dict[str, pa.Array] = {"t_ns": pa.array(ego.t_ns, pa.int64())}
     for f in EGO_FIELDS:
         cols[f] = pa.array(getattr(ego, f), pa.float64())
@@ -360,10 +376,10 @@ def _write_ego(path: Path, ego: EgoTrack) -> None:
         v = getattr(ego, f)
         if v is not None:
             cols[f] = pa.array(v, pa.float64() if v.dtype.kind == "f" else pa.int8())
-    _write_table(path, pa.table(cols))
+    return pa.table(cols)
 
 
-def _write_agents(d: Path, ag: AgentTracks) -> None:
+def _agent_tables(ag: AgentTracks) -> dict[str, pa.Table]:
     t = len(ag.t_ns)
     cols: dict[str, pa.Array] = {
         "id": pa.array(ag.ids, pa.string()),
@@ -383,15 +399,16 @@ def _write_agents(d: Path, ag: AgentTracks) -> None:
     cols["valid"] = (
         pa.FixedSizeListArray.from_arrays(vflat, t) if t else pa.array([[]] * len(ag), pa.list_(pa.bool_()))
     )
-    _write_table(d / "agents.parquet", pa.table(cols))
-    _write_table(d / "agent_times.parquet", pa.table({"t_ns": pa.array(ag.t_ns, pa.int64())}))
+    return {
+        "agents.parquet": pa.table(cols),
+        "agent_times.parquet": pa.table({"t_ns": pa.array(ag.t_ns, pa.int64())}),
+    }
 
 
-def _write_map(d: Path, m: VectorMap) -> None:
+def _map_tables(m: VectorMap) -> dict[str, pa.Table]:
     lanes = m.lanes
-    _write_table(
-        d / "lanes.parquet",
-        pa.table(
+    return {
+        "lanes.parquet": pa.table(
             {
                 "id": pa.array([x.id for x in lanes], pa.string()),
                 "kind": pa.array([x.kind.value for x in lanes], pa.string()),
@@ -410,19 +427,13 @@ def _write_map(d: Path, m: VectorMap) -> None:
                 "stop_line_ids": pa.array([x.stop_line_ids for x in lanes], pa.list_(pa.string())),
             }
         ),
-    )
-    _write_table(
-        d / "crosswalks.parquet",
-        pa.table(
+        "crosswalks.parquet": pa.table(
             {
                 "id": pa.array([c.id for c in m.crosswalks], pa.string()),
                 "polygon": pa.array([_flat(c.polygon) for c in m.crosswalks], pa.list_(pa.float64())),
             }
         ),
-    )
-    _write_table(
-        d / "stop_lines.parquet",
-        pa.table(
+        "stop_lines.parquet": pa.table(
             {
                 "id": pa.array([s.id for s in m.stop_lines], pa.string()),
                 "polygon": pa.array([_flat(s.polygon) for s in m.stop_lines], pa.list_(pa.float64())),
@@ -430,46 +441,36 @@ def _write_map(d: Path, m: VectorMap) -> None:
                 "lane_ids": pa.array([s.lane_ids for s in m.stop_lines], pa.list_(pa.string())),
             }
         ),
-    )
-    _write_table(
-        d / "areas.parquet",
-        pa.table(
+        "areas.parquet": pa.table(
             {
                 "id": pa.array([a.id for a in m.areas], pa.string()),
                 "polygon": pa.array([_flat(a.polygon) for a in m.areas], pa.list_(pa.float64())),
                 "kind": pa.array([a.kind.value for a in m.areas], pa.string()),
             }
         ),
-    )
-    _write_table(
-        d / "drivable.parquet",
-        pa.table({"polygon": pa.array([_flat(p) for p in m.drivable_area], pa.list_(pa.float64()))}),
-    )
-
-
-def _write_lights(path: Path, tl: TrafficLightStates) -> None:
-    _write_table(
-        path,
-        pa.table(
-            {
-                "t_ns": pa.array(tl.t_ns, pa.int64()),
-                "lane_id": pa.array(tl.lane_ids, pa.string()),
-                "state": pa.array(tl.states, pa.int8()),
-            }
+        "drivable.parquet": pa.table(
+            {"polygon": pa.array([_flat(p) for p in m.drivable_area], pa.list_(pa.float64()))}
         ),
+    }
+
+
+def _lights_table(tl: TrafficLightStates) -> pa.Table:
+    return pa.table(
+        {
+            "t_ns": pa.array(tl.t_ns, pa.int64()),
+            "lane_id": pa.array(tl.lane_ids, pa.string()),
+            "state": pa.array(tl.states, pa.int8()),
+        }
     )
 
 
-def _write_tags(path: Path, tags: list[ScenarioTag]) -> None:
-    _write_table(
-        path,
-        pa.table(
-            {
-                "t_ns": pa.array([g.t_ns for g in tags], pa.int64()),
-                "type": pa.array([g.type for g in tags], pa.string()),
-                "agent_id": pa.array([g.agent_id for g in tags], pa.string()),
-            }
-        ),
+def _tags_table(tags: list[ScenarioTag]) -> pa.Table:
+    return pa.table(
+        {
+            "t_ns": pa.array([g.t_ns for g in tags], pa.int64()),
+            "type": pa.array([g.type for g in tags], pa.string()),
+            "agent_id": pa.array([g.agent_id for g in tags], pa.string()),
+        }
     )
 
 
@@ -586,8 +587,9 @@ class LogReader:
 
     def _table(self, name: str) -> pa.Table:
         # ParquetFile.read skips the dataset-discovery layer of read_table (about 2x faster for
-        # the small per-log tables)
-        return pq.ParquetFile(self.folder / name).read()
+        # the small per-log tables); for a small local file, the coalescing pre-buffer and the
+        # thread pool cost more than they save (about half the CPU of a log's table reads)
+        return pq.ParquetFile(self.folder / name, pre_buffer=False).read(use_threads=False)
 
     @functools.cached_property
     def ego(self) -> EgoTrack:
