@@ -5,8 +5,8 @@ Every random draw in the toolkit comes from :func:`rng_for`, seeded by
 an unseeded shuffle. Ids are content-addressed with :func:`sha256_hex` / :func:`stable_id`.
 
 Encoded camera images are the bulk of every log (gigabytes per hour), so their content ids use
-XXH3-128 (:func:`image_digest`, via the ``xxhash`` library) rather than sha256: about 20x faster
-(7 GB/s against 1-1.5 GB/s for sha256 with SHA-NI on one core, measured on 56 kB JPEGs), and 128
+XXH3-128 (:func:`image_digest`, via the ``xxhash`` library) rather than sha256: 7-23 GB/s on one
+core against 1.1-1.6 GB/s for sha256 with SHA-NI (measured on 20 kB and 56 kB images), and 128
 bits make an accidental collision between two different images negligible (~n^2 / 2^129 for n
 images). It is not a cryptographic hash: the ids deduplicate and check integrity against
 corruption, not against a forger; shard files keep their sha256 in the dataset manifest.
