@@ -78,6 +78,28 @@ class LanePosition:
     width_m: float
 
 
+def _linestrings(coords: list[np.ndarray]) -> list[shapely.Geometry]:
+    """``[shapely.LineString(c) for c in coords]`` in one bulk call."""
+    if not coords:
+        return []
+    if any(len(c) == 0 for c in coords):  # an empty one has no index in the bulk call
+        return [shapely.LineString(c) for c in coords]
+    flat = np.concatenate([np.asarray(c, np.float64).reshape(-1, 2) for c in coords])
+    idx = np.repeat(np.arange(len(coords)), [len(c) for c in coords])
+    return list(shapely.linestrings(flat, indices=idx))
+
+
+def _polygons(rings: list[np.ndarray]) -> list[shapely.Geometry]:
+    """``[shapely.Polygon(r) for r in rings]`` (rings closed where open) in one bulk call."""
+    if not rings:
+        return []
+    if any(len(r) == 0 for r in rings):
+        return [shapely.Polygon(r) for r in rings]
+    flat = np.concatenate([np.asarray(r, np.float64).reshape(-1, 2) for r in rings])
+    idx = np.repeat(np.arange(len(rings)), [len(r) for r in rings])
+    return list(shapely.polygons(shapely.linearrings(flat, indices=idx)))
+
+
 def _offset(center: np.ndarray, dist: float) -> np.ndarray:
     d = np.gradient(center, axis=0) if len(center) > 1 else np.array([[1.0, 0.0]])
     n = np.stack([-d[:, 1], d[:, 0]], -1)
@@ -94,27 +116,25 @@ class MapIndex:
         self.lanes: list[Lane] = list(vmap.lanes)
         self.ids: list[str] = [ln.id for ln in self.lanes]
         self.index_of: dict[str, int] = {lid: i for i, lid in enumerate(self.ids)}
-        self._lines = [shapely.LineString(ln.centerline) for ln in self.lanes]
+        # geometries are created in bulk (one shapely call per kind, not one per object: the
+        # same coordinates, so the same geometries and trees)
+        self._lines = _linestrings([ln.centerline for ln in self.lanes])
         self._line_tree = STRtree(self._lines)
-        self._polys = [self._lane_polygon(ln, line) for ln, line in zip(self.lanes, self._lines)]
+        self._polys = self._lane_polygons()
         self._poly_tree = STRtree(self._polys)
-        self._cw_polys = [shapely.Polygon(c.polygon) for c in vmap.crosswalks if len(c.polygon) >= 3]
+        self._cw_polys = _polygons([c.polygon for c in vmap.crosswalks if len(c.polygon) >= 3])
         self._cw_ids = [c.id for c in vmap.crosswalks if len(c.polygon) >= 3]
         self._cw_tree = STRtree(self._cw_polys)
         self._stop_polys = [
             shapely.Polygon(s.polygon) if len(s.polygon) >= 3 else shapely.LineString(s.polygon)
             for s in vmap.stop_lines
         ]
-        self._inter_polys = [
-            shapely.Polygon(a.polygon)
-            for a in vmap.areas
-            if a.kind == AreaKind.INTERSECTION and len(a.polygon) >= 3
-        ]
-        self._pudo_polys = [
-            shapely.Polygon(a.polygon)
-            for a in vmap.areas
-            if a.kind == AreaKind.PICKUP_DROPOFF and len(a.polygon) >= 3
-        ]
+        self._inter_polys = _polygons(
+            [a.polygon for a in vmap.areas if a.kind == AreaKind.INTERSECTION and len(a.polygon) >= 3]
+        )
+        self._pudo_polys = _polygons(
+            [a.polygon for a in vmap.areas if a.kind == AreaKind.PICKUP_DROPOFF and len(a.polygon) >= 3]
+        )
         self._stop_tree = STRtree(self._stop_polys)
         self._lines_arr = np.array(self._lines, dtype=object)
         self._polys_arr = np.array(self._polys, dtype=object)
@@ -129,18 +149,37 @@ class MapIndex:
         # current_lane answers per exact pose: samples of a log query the same 10 Hz poses
         # again and again (lane changes over each 8 s future, lane position, route path)
         self._current: dict[tuple[float, float, float, float], str | None] = {}
+        # the route lanes of the last route asked for (path_ahead asks once per query)
+        self._route_lanes: tuple[tuple[tuple[str, ...], tuple[str, ...]], frozenset[str]] | None = None
 
     # ---------------------------------------------------------------- geometry per lane
 
-    def _lane_polygon(self, ln: Lane, line: shapely.LineString) -> shapely.Geometry:
-        if ln.left_boundary is not None and ln.right_boundary is not None:
-            ring = np.concatenate([ln.left_boundary, ln.right_boundary[::-1]])
-            poly = shapely.Polygon(ring)
-            if not poly.is_valid:
-                poly = poly.buffer(0)
-            if not poly.is_empty and poly.area > 0:
-                return poly
-        return line.buffer(self.default_width / 2.0, cap_style="flat")
+    def _lane_polygons(self) -> list[shapely.Geometry]:
+        """Every lane's polygon: the ring of its left and (reversed) right boundary, made valid
+        (``buffer(0)``) where it is not; where that is empty, or the lane has no boundaries, its
+        centreline buffered by half the default width. The rings are made in one bulk call."""
+        with_bounds = [
+            k
+            for k, ln in enumerate(self.lanes)
+            if ln.left_boundary is not None and ln.right_boundary is not None
+        ]
+        rings = [
+            np.concatenate([self.lanes[k].left_boundary, self.lanes[k].right_boundary[::-1]])  # type: ignore[index]
+            for k in with_bounds
+        ]
+        polys: list[shapely.Geometry | None] = [None] * len(self.lanes)
+        made = _polygons(rings)
+        if made:
+            ok = shapely.is_valid(np.array(made, dtype=object))
+            for k, poly, valid in zip(with_bounds, made, ok.tolist()):
+                if not valid:
+                    poly = poly.buffer(0)
+                if not poly.is_empty and poly.area > 0:
+                    polys[k] = poly
+        for k in range(len(self.lanes)):
+            if polys[k] is None:
+                polys[k] = self._lines[k].buffer(self.default_width / 2.0, cap_style="flat")
+        return polys  # type: ignore[return-value]
 
     def lane(self, lane_id: str) -> Lane:
         return self.lanes[self.index_of[lane_id]]
@@ -346,10 +385,16 @@ class MapIndex:
 
     def route_lane_ids(self, route: Route) -> set[str]:
         """Lanes on the route: its lane ids plus every lane of its roadblocks (lane groups)."""
+        # keyed by the route's content (a Route is mutable): the ids are few, the lanes many
+        key = (tuple(route.lane_ids), tuple(route.roadblock_ids))
+        got = self._route_lanes
+        if got is not None and got[0] == key:
+            return set(got[1])
         out = {lid for lid in route.lane_ids if lid in self.index_of}
         blocks = set(route.roadblock_ids)
         if blocks:
             out.update(ln.id for ln in self.lanes if ln.lane_group_id in blocks)
+        self._route_lanes = (key, frozenset(out))
         return out
 
     def traffic_light_state(self, lane_id: str, lights: TrafficLightStates, t_ns: int) -> TrafficLightState:

@@ -18,7 +18,15 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from drivecore.schema import AgentTracks, EgoTrack, LogMeta, Route, TrafficLightStates, VectorMap
+from drivecore.schema import (
+    AgentTracks,
+    EgoReference,
+    EgoTrack,
+    LogMeta,
+    Route,
+    TrafficLightStates,
+    VectorMap,
+)
 
 NS_PER_S = 1_000_000_000
 
@@ -151,7 +159,13 @@ class EgoStates:
 
     @property
     def xy(self) -> np.ndarray:
-        return np.stack([self.x_m, self.y_m], axis=-1)
+        """(T, 2) positions (a new array: ``np.stack([x_m, y_m], -1)``, filled directly, which
+        costs a fraction of ``np.stack``'s dispatch on these short windows)."""
+        x = np.asarray(self.x_m)
+        out = np.empty((*x.shape, 2), np.result_type(x, self.y_m))
+        out[..., 0] = x
+        out[..., 1] = self.y_m
+        return out
 
     def speed_mps(self) -> np.ndarray:
         return np.hypot(self.vx_mps, self.vy_mps)
@@ -296,8 +310,6 @@ def nearest_native_index(times: np.ndarray, t_ns: int) -> int:
 
 def ego_center_xy(meta: LogMeta, x: float, y: float, yaw: float) -> tuple[float, float]:
     """The ego box centre (world m) from the logged reference point (rear axle or centre)."""
-    from drivecore.schema import EgoReference
-
     if meta.ego_reference == EgoReference.CENTER:
         return float(x), float(y)
     off = float(meta.ego_rear_axle_to_center_m)

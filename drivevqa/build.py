@@ -86,7 +86,22 @@ def resolve_sources(
 
 def _phase1(args: tuple[str, DriveVQAConfig]) -> LogCandidates:
     folder, cfg = args
-    reader = LogReader(Path(folder))
+    return _describe_log(LogReader(Path(folder)), cfg)
+
+
+def _phase1_here(reader: LogReader, cfg: DriveVQAConfig) -> LogCandidates:
+    """Phase 1 of one log in this process (one worker): on a reader of its own, so the log's
+    tables are freed with it, but the image index it read is handed to ``reader``, which
+    writes the log's images in phase 3 (the index is read once, not twice)."""
+    fresh = LogReader(reader.folder)
+    cands = _describe_log(fresh, cfg)
+    # functools.cached_property keeps its value in the instance __dict__
+    if "image_rows" in fresh.__dict__ and "image_rows" not in reader.__dict__:
+        reader.__dict__["image_rows"] = fresh.__dict__["image_rows"]
+    return cands
+
+
+def _describe_log(reader: LogReader, cfg: DriveVQAConfig) -> LogCandidates:
     if "images.parquet" in reader.manifest.get("files", {}):
         reader.check_image_index()  # a clear error for an altered index, not a Parquet one
     cands = log_candidates(reader, cfg)
@@ -228,7 +243,10 @@ def _pool(workers: int) -> cf.ProcessPoolExecutor:
     """A process pool whose workers fork from a forkserver that has imported DriveVQA once
     (a clean single-threaded parent: no inherited locks or threads, unlike plain fork; and
     about a second cheaper per worker than spawn, which imports everything in every worker).
-    Falls back to spawn where there is no forkserver."""
+    The workers also use the allocator settings of short-lived processes (Arrow's system
+    allocator, no numpy huge-page advice; :mod:`drivevqa._preload`): with the defaults, two fresh
+    workers spent about 0.4 s of system time faulting in memory per realistic bench build, the
+    reason two workers used more CPU than one. Falls back to spawn where there is no forkserver."""
     ctx: Any
     if "forkserver" in mp.get_all_start_methods():
         ctx = mp.get_context("forkserver")
@@ -315,7 +333,15 @@ def build(
             pool = stack.enter_context(_pool(n))
         t1 = bar.add_task("drivevqa: describe", total=len(readers))
         p1 = [(str(r.folder), cfg) for r in readers]
-        cands = mapper(_phase1, p1) if mapper else _map(_phase1, p1, workers, lambda: bar.advance(t1), pool)
+        if mapper is not None:
+            cands = mapper(_phase1, p1)
+        elif pool is None:
+            cands = []
+            for r in readers:
+                cands.append(_phase1_here(r, cfg))
+                bar.advance(t1)
+        else:
+            cands = _map(_phase1, p1, workers, lambda: bar.advance(t1), pool)
         # a mapper reports a log that failed as None: it is left out, the rest goes on
         failed = {r.log_id for r, c in zip(readers, cands) if c is None}
         cands = [c for c in cands if c is not None]

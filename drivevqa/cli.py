@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import textwrap
 from collections.abc import Sequence
@@ -260,7 +261,19 @@ def _show(a: argparse.Namespace) -> int:
     raise DriveCoreError(f"{a.dir}: no sample {a.sample!r}")
 
 
+def _short_lived_allocators() -> None:
+    """The command is a process that lives for one build: it uses the allocator settings of the
+    build's pool workers (:mod:`drivevqa._preload`: Arrow's system allocator, no huge-page
+    advice for numpy), which fault in fresh memory at a fraction of the kernel time. Only while
+    neither library is loaded yet (never when called in-process by a program that uses them),
+    and an explicit setting of either variable is kept. Outputs do not depend on it."""
+    if "numpy" not in sys.modules and "pyarrow" not in sys.modules:
+        os.environ.setdefault("NUMPY_MADVISE_HUGEPAGE", "0")
+        os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", "system")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    _short_lived_allocators()
     try:
         a = _parser().parse_args(argv)
     except SystemExit as e:  # argparse: usage errors exit 2 with one message, --help exits 0

@@ -152,16 +152,29 @@ class Description:
     def motion(self) -> tuple[float, float, float]:
         """(speed m/s, longitudinal acceleration m/s^2, yaw rate rad/s) now: the same values as
         ``ego_state_now`` reports, without its map and agent queries."""
-        w = ego_window(self.source, self.t_ns, 0.0, 0.0)
+        w = self._now
         st, c = w.states, w.cur
         return float(np.hypot(st.vx_mps[c], st.vy_mps[c])), float(st.ax_mps2[c]), float(st.yaw_rate_radps[c])
+
+    @cached_property
+    def _now(self) -> Any:
+        """The one-step ego window at ``t_ns`` (what ``ego_state_now`` reads), shared by
+        :attr:`motion` and :attr:`lane`."""
+        return ego_window(self.source, self.t_ns, 0.0, 0.0)
+
+    @property
+    def speed_mps(self) -> float:
+        """The ego speed now (m/s, 4 decimals): the structured ego state's ``speed_mps``, from
+        :attr:`motion` (the same computation as ``ego_state_now``'s), so a speed answer does not
+        pay for the lane, path and lead-vehicle queries of the full ego state."""
+        return round(float(self.motion[0]), 4)
 
     @cached_property
     def lane(self) -> Any:
         """The ego's lane position (``ego_state_now``'s query alone); None off the map."""
         if not self.has_map:
             return None
-        w = ego_window(self.source, self.t_ns, 0.0, 0.0)
+        w = self._now
         cx, cy = centre_of(self.source, w.pose.x, w.pose.y, w.pose.yaw)
         return map_index(self.source.map).lane_position(cx, cy, w.pose.yaw)
 

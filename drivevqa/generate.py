@@ -159,12 +159,15 @@ def log_candidates(reader: Any, cfg: DriveVQAConfig, templates: TemplateSet | No
             f"{[c.name for c in reader.cameras]}; pass --allow-missing-cameras or choose --cameras"
         )
     cam_times = {c: np.asarray(reader.image_times(c), np.int64) for c in cams if c in have}
+    # each camera's image nearest to every sample time, in one search per camera
+    t_arr = np.asarray(times, np.int64)
+    nearest = {c: _nearest_many(ct, t_arr) for c, ct in cam_times.items()}
     rows: list[dict[str, Any]] = []
     seen: set[str] = set()
-    for t in times:
+    for k, t in enumerate(times):
         # images first: a sample without its images is never described (cheap, and the skip
         # counts below then only count samples that exist)
-        images = _sample_images(reader, t, cams, cfg, cam_times)
+        images = _sample_images(int(t), k, cams, cfg, nearest)
         if images is None or (have and not images):
             counts["samples_missing_images"] += 1
             continue
@@ -236,18 +239,19 @@ def log_candidates(reader: Any, cfg: DriveVQAConfig, templates: TemplateSet | No
 
 
 def _sample_images(
-    reader: Any, t_ns: int, cams: Sequence[str], cfg: DriveVQAConfig, cam_times: dict[str, np.ndarray]
+    t_ns: int, k: int, cams: Sequence[str], cfg: DriveVQAConfig, nearest: dict[str, list[int | None]]
 ) -> list[tuple[str, int]] | None:
     """(camera, image t_ns) for each camera in order; None if a required one has no image within
-    ``max_image_dt_s`` of the sample time."""
+    ``max_image_dt_s`` of the sample time. ``nearest[camera][k]``: the camera's image nearest
+    to sample ``k`` (:func:`_nearest_many`), ``t_ns`` that sample's time."""
     tol = int(round(cfg.max_image_dt_s * 1e9))
     out = []
     for cam in cams:
-        times = cam_times.get(cam)
-        if times is None:
+        near = nearest.get(cam)
+        if near is None:
             continue  # allowed missing camera (checked by the caller)
-        best = _nearest(times, int(t_ns))
-        if best is None or abs(best - int(t_ns)) > tol:
+        best = near[k]
+        if best is None or abs(best - t_ns) > tol:
             if cfg.allow_missing_cameras:
                 continue
             return None
@@ -255,12 +259,17 @@ def _sample_images(
     return out
 
 
-def _nearest(times: np.ndarray, t_ns: int) -> int | None:
+def _nearest_many(times: np.ndarray, query: np.ndarray) -> list[int | None]:
+    """For each query time, the time in sorted ``times`` nearest to it (the earlier of two at
+    the same distance); None for all when ``times`` is empty."""
     if not len(times):
-        return None
-    i = int(np.searchsorted(times, t_ns))
-    cand = [int(times[j]) for j in (i - 1, i) if 0 <= j < len(times)]
-    return min(cand, key=lambda v: (abs(v - t_ns), v))
+        return [None] * len(query)
+    i = np.searchsorted(times, query)
+    left = times[np.clip(i - 1, 0, len(times) - 1)]
+    right = times[np.clip(i, 0, len(times) - 1)]
+    # left exists when i > 0; right when i < n; on a tie the earlier (left) one wins
+    take_right = (i == 0) | ((i < len(times)) & (np.abs(right - query) < np.abs(left - query)))
+    return [int(v) for v in np.where(take_right, right, left).tolist()]
 
 
 def _structured_answer(tpl: Template, d: Description) -> dict[str, Any]:
@@ -284,7 +293,8 @@ def _structured_answer(tpl: Template, d: Description) -> dict[str, Any]:
         }.get(tpl.id, d.text.get(tpl.needs[0], ""))
         return {"format": "choice", "value": value, "choices": list(tpl.choices), "meta_actions": ma}
     if tpl.answer_format == "number":
-        return {"format": "number", "value": s["ego_state"]["speed_mps"], "unit": "m/s"}
+        # the ego state's speed_mps, without the ego state's map and agent queries
+        return {"format": "number", "value": d.speed_mps, "unit": "m/s"}
     return {"format": "text", "ego_state": s["ego_state"]}
 
 

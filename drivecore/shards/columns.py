@@ -136,16 +136,27 @@ class Columns:
 
 def _str_keys_only(obj: Any) -> bool:
     """True when every dict in ``obj`` (nested in dicts and lists) has only ``str`` keys."""
-    if isinstance(obj, dict):
-        if not all(type(k) is str for k in obj):
-            return False
-        vals: Any = obj.values()
-    elif isinstance(obj, list | tuple):
-        vals = obj
-    else:
-        return True
-    # recurse into containers only (a waypoint list is mostly scalars)
-    return all(_str_keys_only(v) for v in vals if isinstance(v, dict | list | tuple))
+    # iterative, and scalars are skipped by their exact type (a waypoint list is thousands of
+    # floats): the check runs on every JSON value a dataset writes
+    todo = [obj]
+    while todo:
+        o = todo.pop()
+        if isinstance(o, dict):
+            for k in o:
+                if type(k) is not str:
+                    return False
+            vals: Any = o.values()
+        elif isinstance(o, list | tuple):
+            vals = o
+        else:
+            continue
+        for v in vals:
+            tv = type(v)
+            if tv is float or tv is str or tv is int or tv is bool or v is None:
+                continue
+            if isinstance(v, dict | list | tuple):
+                todo.append(v)
+    return True
 
 
 def fast_canonical_json(obj: Any) -> str:

@@ -97,17 +97,46 @@ def _table_bytes(table: pa.Table, **kw: Any) -> pa.Buffer:
     return sink.getvalue()
 
 
-def _binary_column(blobs: Sequence[bytes | memoryview]) -> pa.Array:
-    """A binary array of ``blobs`` built with one copy of their bytes (one join into the data
-    buffer), not one Python-level conversion per value."""
+def _binary_column(
+    blobs: Sequence[bytes | memoryview], spans: Sequence[tuple[int, int, int] | None] = ()
+) -> pa.Array:
+    """A binary array of ``blobs`` built with at most one copy of their bytes (one join into the
+    data buffer), not one Python-level conversion per value.
+
+    ``spans`` (optional, one per blob): ``(buffer, start, end)`` when the blob is the byte range
+    ``start:end`` of a read buffer of :meth:`LogWriter.add_store_images`. When every blob is such a range and they follow each other without a gap in one buffer (the
+    store's gathered read in the part's order), the column is a view of that buffer: no copy."""
     lens = np.fromiter((len(b) for b in blobs), np.int64, len(blobs))
     total = int(lens.sum())
     if total >= (1 << 31) - 1:  # int32 offsets of pa.binary() would overflow: let Arrow chunk it
         return pa.array([bytes(b) for b in blobs], pa.binary())
     offsets = np.zeros(len(blobs) + 1, np.int32)
     np.cumsum(lens, out=offsets[1:])
+    view = _contiguous(spans, len(blobs))
+    if view is not None:
+        return pa.Array.from_buffers(pa.binary(), len(blobs), [None, pa.py_buffer(offsets), view])
     data = b"".join(blobs)
     return pa.Array.from_buffers(pa.binary(), len(blobs), [None, pa.py_buffer(offsets), pa.py_buffer(data)])
+
+
+def _contiguous(spans: Sequence[tuple[Any, int, int] | None], n: int) -> pa.Buffer | None:
+    """The one buffer range the ``spans`` cover back to back, or None."""
+    if n == 0 or len(spans) != n or any(sp is None for sp in spans):
+        return None
+    base, start, end = spans[0]  # type: ignore[misc]
+    for sp in spans[1:]:
+        b, s0, s1 = sp  # type: ignore[misc]
+        if b is not base or s0 != end:
+            return None
+        end = s1
+    return pa.py_buffer(base)[start:end]
+
+
+def _read_part(path: Path, columns: Sequence[str] | None = None) -> pa.Table:
+    """A local part file: ParquetFile.read, without the dataset-discovery layer of read_table,
+    the coalescing pre-buffer and the thread pool (each costs more than it saves on a small
+    local file)."""
+    return pq.ParquetFile(path, pre_buffer=False).read(columns=columns, use_threads=False)
 
 
 def _write_part(path: Path, data: pa.Buffer, durable: bool = False) -> None:
@@ -121,6 +150,50 @@ def _write_part(path: Path, data: pa.Buffer, durable: bool = False) -> None:
             f.flush()
             os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+class _HashingSink:
+    """A write-only file object that hashes (sha256) what it writes: Parquet goes straight into
+    the file, hashed on the way, instead of into a growing in-memory buffer first (one copy and
+    a reallocation chain less for a part of image bytes)."""
+
+    def __init__(self, f: Any) -> None:
+        self._f = f
+        self.sha256 = hashlib.sha256()
+        self.size = 0
+        self.closed = False
+
+    def write(self, data: Any) -> int:
+        self.sha256.update(data)
+        n = self._f.write(data)
+        self.size += n
+        return int(n)
+
+    def flush(self) -> None:
+        self._f.flush()
+
+    def tell(self) -> int:
+        return self.size
+
+    def writable(self) -> bool:
+        return True
+
+    def close(self) -> None:  # the caller closes the real file
+        self.closed = True
+
+
+def _write_table_part(path: Path, table: pa.Table, durable: bool = False, **kw: Any) -> tuple[int, str]:
+    """:func:`_write_part` of ``table`` as Parquet (``kw``: the writer options), written and
+    hashed in one pass; returns (bytes, sha256 hex). The bytes are those of :func:`_table_bytes`."""
+    tmp = path.with_name(f".tmp-{path.name}.{os.getpid()}")
+    with open(tmp, "wb") as f:
+        sink = _HashingSink(f)
+        pq.write_table(table, sink, **kw)
+        f.flush()
+        if durable:
+            os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return sink.size, sink.sha256.hexdigest()
 
 
 def _store_fingerprint(p: Path) -> dict[str, Any]:
@@ -186,6 +259,8 @@ class LogWriter:
         self._images: dict[str, tuple[str, int, int, int, str, bytes | memoryview]] = {}
         self._cams: dict[str, set[str]] = {}  # byte-identical frames may come from several cameras
         self._elsewhere: set[str] = set()
+        # image id -> (read buffer, start, end) of the bytes add_store_images gathered
+        self._spans: dict[str, tuple[Any, int, int]] = {}
         self._done = False
 
     def stored_elsewhere(self, ids: Iterable[str]) -> None:
@@ -206,10 +281,10 @@ class LogWriter:
         *,
         known_id: str | None = None,
     ) -> str:
-        """Store one encoded image (once per content) and return its id (sha256 hex of ``data``).
+        """Store one encoded image (once per content) and return its id (``image_id(data)``, XXH3-128 hex).
 
         ``width``/``height`` (pixels) and ``format`` are read from the JPEG/PNG header when 0/"".
-        ``known_id`` is the sha256 hex of ``data`` when the caller already has it from a checked
+        ``known_id`` is the content id of ``data`` when the caller already has it from a checked
         source (a scene store's image index, :meth:`add_store_images`): it is used instead of
         hashing the bytes again. ``data`` may be a read-only byte view (kept, not copied, until
         the log is committed).
@@ -252,7 +327,7 @@ class LogWriter:
         """Add the images (camera, t_ns) of a scene-store log (:class:`drivecore.store.LogReader`)
         and return their ids in the order of ``refs``.
 
-        The ids are the sha256 digests of the store's image index, which the store writer took
+        The ids are the digests in the store's image index, which the store writer took
         from the very bytes it wrote; the index is first checked against the log's manifest
         (:meth:`LogReader.check_image_index`: a cheap check, the bytes are not rehashed). A
         reader of the dataset still checks every image against its id
@@ -265,23 +340,55 @@ class LogWriter:
         # one stored (as with add_image)
         uniq = list(dict.fromkeys(refs))
         reader.check_image_index()
-        data, bounds = reader.read_images(uniq)
-        view = memoryview(data).toreadonly()
         rows = reader.image_rows
-        ids: dict[tuple[str, int], str] = {}
+        # Bytes are read only for images this log's part stores: not for those an earlier log
+        # stores (stored_elsewhere), nor for a second (camera, t_ns) of bytes already added. They
+        # are read in the order the part will hold them (t_ns, camera), so the part's data column
+        # is a view of the read buffer (no copy; :func:`_binary_column`).
+        want: dict[str, tuple[str, int]] = {}
+        for cam, t in uniq:
+            sha = rows[(cam, t)][2]
+            if sha not in self._elsewhere and sha not in self._images:
+                want.setdefault(sha, (cam, t))
+        order = sorted(want.values(), key=lambda k: (k[1], k[0]))
+        data, bounds = reader.read_images(order)
+        view = memoryview(data).toreadonly()
         b = bounds.tolist()
-        for i, (cam, t) in enumerate(uniq):
+        got = {k: (b[i], b[i + 1]) for i, k in enumerate(order)}
+        ids: dict[tuple[str, int], str] = {}
+        for cam, t in uniq:
             _, _, sha, fmt, w, h = rows[(cam, t)]
             if sizes is not None and cam in sizes:
                 w, h = sizes[cam]
-            blob = view[b[i] : b[i + 1]]
+            span = got.get((cam, t))
+            if span is None:  # stored elsewhere, or the same bytes as an image added before
+                if sha in self._images or sha in self._elsewhere:
+                    ids[(cam, t)] = self._add_known(sha, cam, t, w, h, fmt)
+                    continue
+                raise AssertionError("unreachable: every other image was read")  # pragma: no cover
+            blob = view[span[0] : span[1]]
             # the format as the header says (what add_image records), the size as given
             if w and h:
                 f = sniff(blob[:32])[0]
             else:
                 f, w, h = sniff(blob)
             ids[(cam, t)] = self.add_image(blob, cam, t, w, h, f or "bin", known_id=sha)
+            self._spans[sha] = (data, span[0], span[1])
         return [ids[k] for k in refs]
+
+    def _add_known(self, iid: str, camera: str, t_ns: int, width: int, height: int, fmt: str) -> str:
+        """Register image ``iid`` (already added, or stored by an earlier log: never written by
+        this log) for ``camera`` without its bytes; as :meth:`add_image` does for such an id."""
+        if camera not in self._w._cam_index:
+            raise RowError(
+                f"log {self.log_id}",
+                f"image of camera {camera!r}, not one of the dataset's {self._w.cameras}",
+            )
+        self._cams.setdefault(iid, set()).add(camera)
+        if iid not in self._images:
+            # its bytes are another log's: the part leaves it out (commit skips elsewhere ids)
+            self._images[iid] = (camera, int(t_ns), int(width), int(height), fmt or "bin", b"")
+        return iid
 
     def add_views(self, reader: Any, t_ns: int, tolerance_ns: int = 50_000_000) -> list[str]:
         """Add, from a scene-store log (:class:`drivecore.store.LogReader`), the image of each of
@@ -359,16 +466,18 @@ class LogWriter:
         self._rows.clear()
         self._images.clear()
         self._cams.clear()
+        self._spans.clear()
 
     def commit(self) -> None:
         """Write the log's parts (rows sorted by sample id, referenced images only), marker last."""
         if self._done:
             return
         self._done = True
-        self._w._commit_log(self.log_id, self.split, self._rows, self._images, self._elsewhere)
+        self._w._commit_log(self.log_id, self.split, self._rows, self._images, self._elsewhere, self._spans)
         self._rows = []
         self._images = {}
         self._cams = {}
+        self._spans = {}
 
     def __enter__(self) -> LogWriter:
         return self
@@ -609,6 +718,7 @@ class DatasetWriter:
         rows: list[dict[str, Any]],
         images: Mapping[str, tuple[str, int, int, int, str, bytes | memoryview]],
         elsewhere: Set[str] = frozenset(),
+        spans: Mapping[str, tuple[Any, int, int]] | None = None,
     ) -> None:
         if self._complete_logs is not None:
             return  # the finished dataset already holds this log
@@ -635,7 +745,9 @@ class DatasetWriter:
                 "width": [images[iid][2] for _, _, iid in ims],
                 "height": [images[iid][3] for _, _, iid in ims],
                 "format": [images[iid][4] for _, _, iid in ims],
-                "data": _binary_column([images[iid][5] for _, _, iid in ims]),
+                "data": _binary_column(
+                    [images[iid][5] for _, _, iid in ims], [(spans or {}).get(iid) for _, _, iid in ims]
+                ),
             },
             schema=IMAGE_SCHEMA,
         )
@@ -645,12 +757,10 @@ class DatasetWriter:
         files = {"rows": {"bytes": rows_data.size}}
         if ims:
             # Written once, already in its final form: the merge links it into images/ (no copy).
-            img_data = _table_bytes(img_table, **_image_parquet_kw())
-            _write_part(self._logs_dir / f"{key}.images.parquet", img_data, durable=True)
-            files["images"] = {
-                "bytes": img_data.size,
-                "sha256": hashlib.sha256(memoryview(img_data)).hexdigest(),
-            }
+            size, digest = _write_table_part(
+                self._logs_dir / f"{key}.images.parquet", img_table, durable=True, **_image_parquet_kw()
+            )
+            files["images"] = {"bytes": size, "sha256": digest}
         marker = {
             "log_id": log_id,
             "split": split,
@@ -742,7 +852,7 @@ class DatasetWriter:
     def _check_unique_sample_ids(self, markers: Mapping[str, dict[str, Any]]) -> None:
         owner: dict[str, str] = {}
         for key in sorted(markers, key=lambda k: markers[k]["log_id"]):
-            t = pq.read_table(self._logs_dir / f"{key}.rows.parquet", columns=[SAMPLE_ID])
+            t = _read_part(self._logs_dir / f"{key}.rows.parquet", columns=[SAMPLE_ID])
             lid = markers[key]["log_id"]
             for sid in t.column(0).to_pylist():
                 other = owner.setdefault(sid, lid)
@@ -918,7 +1028,7 @@ def _write_shard(
     kind = "images" if images else "rows"
     for piece in entry["pieces"]:
         key = piece[0]
-        part = pq.read_table(w._logs_dir / f"{key}.{kind}.parquet")
+        part = _read_part(w._logs_dir / f"{key}.{kind}.parquet")
         if images:
             tables.append(part.take(pa.array(piece[1], type=pa.int64())))
         else:
