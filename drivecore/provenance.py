@@ -44,10 +44,17 @@ def generator_info(component: str) -> dict[str, Any]:
 def library_versions(
     names: tuple[str, ...] = ("numpy", "pyarrow", "opencv-python-headless"),
 ) -> dict[str, str]:
-    out = {}
+    """Installed versions of ``names`` ("absent" when not installed), looked up once per process
+    (each lookup scans the installed distributions: milliseconds, on every dataset written)."""
+    return dict(_versions(tuple(names)))
+
+
+@functools.lru_cache(maxsize=16)
+def _versions(names: tuple[str, ...]) -> tuple[tuple[str, str], ...]:
+    out = []
     for n in names:
         try:
-            out[n] = metadata.version(n)
+            out.append((n, metadata.version(n)))
         except metadata.PackageNotFoundError:
-            out[n] = "absent"
-    return out
+            out.append((n, "absent"))
+    return tuple(out)

@@ -57,7 +57,9 @@ def dataset_statistics(dataset_dir: str | Path, manifest: Mapping[str, Any] | No
     for rec in m["shards"]:
         if not want:
             break
-        t = pq.read_table(root / rec["path"], columns=want)
+        # one small read per shard: no pre-buffering or thread pool (they cost more than they
+        # save on a few columns of a shard, and this runs serially at the end of every build)
+        t = pq.ParquetFile(root / rec["path"], pre_buffer=False).read(columns=want, use_threads=False)
         tasks = t.column("task").to_pylist() if "task" in want else ["all"] * t.num_rows
         if "answer" in want:
             for task, ans in zip(tasks, t.column("answer").to_pylist()):
@@ -69,7 +71,8 @@ def dataset_statistics(dataset_dir: str | Path, manifest: Mapping[str, Any] | No
                 d[str(g)] = d.get(str(g), 0) + 1
     cameras: dict[str, int] = {}
     for rec in m.get("image_shards", []):
-        for cam in pq.read_table(root / rec["path"], columns=["camera"]).column(0).to_pylist():
+        f = pq.ParquetFile(root / rec["path"], pre_buffer=False)
+        for cam in f.read(columns=["camera"], use_threads=False).column(0).to_pylist():
             cameras[cam] = cameras.get(cam, 0) + 1
     return {
         "answers": {
