@@ -220,9 +220,10 @@ def _built_logs(
                 try:
                     built = queue.popleft().result()
                 except BrokenProcessPool as e:
+                    # the pool is broken for every log still queued: say which log it stopped at
                     raise DriveCoreError(
-                        f"a synth worker process died while building log {nxt - len(queue) - 1} "
-                        "(out of memory?); rerun with fewer --workers"
+                        f"a synth worker process died (out of memory?) before log {nxt - len(queue) - 1} "
+                        "was built; rerun with fewer --workers"
                     ) from e
                 yield built
         finally:  # a failure (or a caller that stops early) does not wait for logs never used

@@ -147,3 +147,25 @@ def test_cli_unwritable_output_is_one_line(tmp_path: Path, capsys: pytest.Captur
     )
     err = capsys.readouterr().err.strip()
     assert err.startswith("vlmp synth: error:") and str(blocker) in err and "\n" not in err
+
+
+def _dies_on_log_1(cfg: SynthConfig, log_index: int, render: bool):  # type: ignore[no-untyped-def]
+    """Run in a worker process in place of the real builder: exits like an out-of-memory kill."""
+    import os
+
+    from drivecore.synth.generate import build_log
+
+    if log_index == 1:
+        os._exit(137)
+    res, lg, images, visibility = build_log(cfg, log_index, render)
+    return lg, images, visibility, res.sidecar
+
+
+def test_a_dead_worker_is_one_clear_error(tmp_path: Path, monkeypatch) -> None:
+    import drivecore.synth.generate as gen
+    from drivecore.errors import DriveCoreError
+
+    monkeypatch.setattr(gen, "_built_log", _dies_on_log_1)
+    cfg = SynthConfig(seed=4, n_logs=3, duration_s=1.0)
+    with pytest.raises(DriveCoreError, match=r"worker process died \(out of memory\?\) before log [01] "):
+        generate(cfg, tmp_path / "o", "store", progress=False, render=False, workers=2)
