@@ -6,8 +6,9 @@ the project's writers as Foxglove MCAP and as a ROS 2 bag (sqlite3), measured in
 * ``bare``: iterate and decode every message with the underlying library alone
   (``mcap`` + ``mcap_protobuf`` decoder factory / ``rosbags`` AnyReader + deserialize);
 * ``bare+store``: the same, plus putting every image into a scene store (its XXH3-128
-  content digest and the durable write of ``images.bin``): the floor of any ingest that keeps
-  the images;
+  content digest and the durable write of ``images.bin``): the library read plus what keeping
+  the images costs (ingest has its own reader, faster than the library's, so it can come in
+  under this);
 * ``bare+crc`` (MCAP only, for reference): the library read with ``validate_crcs=True``, the
   chunk check ingest always does;
 * ``ingest``: the drivecore source (decode, assemble, check images, stream them into the store).

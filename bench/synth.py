@@ -35,12 +35,12 @@ def _sim_rate(cfg: SynthConfig, indices: list[int]) -> tuple[list[float], list[f
 
 def _render_rate(cfg: SynthConfig, n_frames: int, cameras: int) -> tuple[float, float, int]:
     """(wall s per image, cpu s per image, images) rendering the first frames of one log."""
-    from drivecore.synth.generate import _cameras, _extras_fn
+    from drivecore.synth.generate import _extras_fn, synth_cameras
     from drivecore.synth.render import RenderConfig, Renderer
 
     short = replace(cfg, duration_s=max(1.0, (n_frames - 1) * 0.1))
     res = simulate_log(short, 0)
-    cams = _cameras(cfg)[:cameras]
+    cams = synth_cameras(cfg)[:cameras]
     r = Renderer(cams, RenderConfig())
     r.prepare(res.recorded)
     extras = _extras_fn(res.render_extras)

@@ -26,7 +26,8 @@ import numpy as np
 from xxhash import xxh3_128_digest
 
 IMAGE_DIGEST = "xxh3-128"
-"""Name of the image content-digest algorithm, recorded in store and dataset manifests."""
+"""Name of the image content-digest algorithm, recorded in store manifests."""
+IMAGE_DIGEST_BYTES = 16
 
 
 def image_digest(data: bytes | bytearray | memoryview) -> bytes:
@@ -36,7 +37,7 @@ def image_digest(data: bytes | bytearray | memoryview) -> bytes:
 
 def image_id(data: bytes | bytearray | memoryview) -> str:
     """Content id of an encoded image: the 32 hex digits of its XXH3-128 digest."""
-    return xxh3_128_digest(data).hex()
+    return image_digest(data).hex()
 
 
 def image_id_matches(data: bytes | bytearray | memoryview, iid: str) -> bool:
@@ -44,7 +45,7 @@ def image_id_matches(data: bytes | bytearray | memoryview, iid: str) -> bool:
     of stores and datasets written before the switch to XXH3-128, and are checked as such."""
     if len(iid) == 64:
         return hashlib.sha256(data).hexdigest() == iid
-    return xxh3_128_digest(data).hex() == iid
+    return image_id(data) == iid
 
 
 def sha256_hex(data: bytes | str) -> str:

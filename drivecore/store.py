@@ -49,7 +49,7 @@ import pyarrow.parquet as pq
 
 from drivecore.atomic_io import atomic_write_json
 from drivecore.errors import StoreError
-from drivecore.hashing import IMAGE_DIGEST, file_sha256, image_digest
+from drivecore.hashing import IMAGE_DIGEST, IMAGE_DIGEST_BYTES, file_sha256, image_digest
 from drivecore.schema import (
     AGENT_STATE_FIELDS,
     CONTROL_FIELDS,
@@ -73,7 +73,6 @@ from drivecore.schema import (
 )
 
 STORE_FORMAT = "drivecore-scene-store"
-DIGEST_BYTES = 16  # XXH3-128
 _PARQUET_KW: dict[str, Any] = {"compression": "zstd", "use_dictionary": False, "write_statistics": False}
 # Tables smaller than this are written uncompressed: zstd saves nothing worth having on a few
 # kilobytes and sets up a compressor per column (half the cost of writing such a file).
@@ -114,6 +113,12 @@ def _unflat_req(vals: list[float] | None) -> np.ndarray:
 
 def _sha256_digest(data: bytes) -> bytes:
     return hashlib.sha256(data).digest()
+
+
+def _digests_key(info: dict[str, Any]) -> str | None:
+    """The manifest key of ``images.bin``'s digest-of-digests (``images_sha256`` in stores of
+    sha256 image digests); None for a file covered by a whole-file sha256."""
+    return next((k for k in ("digests_sha256", "images_sha256") if k in info), None)
 
 
 class _ImageIndex:
@@ -192,8 +197,8 @@ class _ImageIndex:
             v = np.frombuffer(a, np_type) if n else np.zeros(0, np_type)
             return pa.array(v, pa_type).take(take)
 
-        hexed = self.digests.hex().encode("ascii")  # 2 * DIGEST_BYTES hex digits per image
-        w = 2 * DIGEST_BYTES
+        hexed = self.digests.hex().encode("ascii")  # 2 * IMAGE_DIGEST_BYTES hex digits per image
+        w = 2 * IMAGE_DIGEST_BYTES
         digest = pa.StringArray.from_buffers(
             n, pa.py_buffer(np.arange(0, w * n + 1, w, dtype=np.int32)), pa.py_buffer(hexed)
         )
@@ -510,27 +515,27 @@ class LogReader:
         ``images.parquet``; stores whose manifest lists a whole-file ``sha256`` for it are
         checked that way."""
         files = self.manifest["files"]
-
-        def per_image(info: dict[str, Any]) -> bool:
-            return "digests_sha256" in info or "images_sha256" in info
-
-        for name, info in sorted(files.items(), key=lambda kv: (per_image(kv[1]), kv[0])):
+        for name, info in sorted(files.items(), key=lambda kv: (_digests_key(kv[1]) is not None, kv[0])):
             p = self.folder / name
             if not p.exists():
                 raise StoreError(f"{p}: missing (listed in the manifest)")
             if p.stat().st_size != info["bytes"]:
                 raise StoreError(f"{p}: content does not match the manifest (corrupt or altered)")
-            if per_image(info):
-                self._verify_images(p, str(info.get("digests_sha256", info.get("images_sha256"))))
+            key = _digests_key(info)
+            if key is not None:
+                # stores written before the image_digest field used sha256 per image
+                self._verify_images(p, str(info[key]), str(info.get("image_digest", "sha256")))
             elif file_sha256(p) != info["sha256"]:
                 raise StoreError(f"{p}: content does not match the manifest (corrupt or altered)")
 
-    def _verify_images(self, path: Path, digests_sha256: str) -> None:
+    def _verify_images(self, path: Path, digests_sha256: str, algorithm: str) -> None:
+        digest_of = {IMAGE_DIGEST: image_digest, "sha256": _sha256_digest}.get(algorithm)
+        if digest_of is None:
+            raise StoreError(f"{self.folder / 'manifest.json'}: unknown image digest {algorithm!r}")
         t = self._image_index
         offs = np.asarray(t.column("offset").to_numpy(), np.int64)
         lens = np.asarray(t.column("length").to_numpy(), np.int64)
         ids = t.column(self._digest_column).to_pylist()
-        digest_of = image_digest if self._digest_column == "digest" else _sha256_digest
         order = np.argsort(offs, kind="stable")
         bad = StoreError(f"{path}: content does not match the manifest (corrupt or altered)")
         # the images must tile the file exactly: no gap, no overlap, nothing after the last

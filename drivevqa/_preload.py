@@ -22,11 +22,10 @@ explicit setting of either variable in the environment is kept. Neither changes 
 from __future__ import annotations
 
 import gc
-import os
 
-# before numpy and pyarrow are imported: both read them once, at import / first allocation
-os.environ.setdefault("NUMPY_MADVISE_HUGEPAGE", "0")
-os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", "system")
+from drivevqa._allocators import use_short_lived_allocators
+
+use_short_lived_allocators()  # before numpy and pyarrow are imported
 
 import numpy.random  # noqa: E402, F401
 import pyarrow.dataset  # noqa: E402, F401

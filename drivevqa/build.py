@@ -106,20 +106,17 @@ def _describe_log(reader: LogReader, cfg: DriveVQAConfig) -> LogCandidates:
         reader.check_image_index()  # a clear error for an altered index, not a Parquet one
     cands = log_candidates(reader, cfg)
     if cfg.image_size is None and cands.rows:
-        # the content ids of the images (the store's sha256), for _shared_images in the parent
+        # the content ids of the images (the store's image digests), for _shared_images in the parent
         index = reader.image_rows
         refs = {(str(c), int(t)) for r in cands.rows for c, t in r["image_refs"]}
         cands.image_ids = {k: index[k][2] for k in sorted(refs)}
     return cands
 
 
-def _image_bytes(
-    reader: LogReader, cam: str, t_ns: int, size: tuple[int, int] | None
-) -> tuple[bytes, int, int]:
+def _image_bytes(reader: LogReader, cam: str, t_ns: int, size: tuple[int, int]) -> tuple[bytes, int, int]:
+    """One image re-encoded at ``size`` (--image-size); pass-through images are added in one
+    gathered read by :meth:`~drivecore.shards.writer.LogWriter.add_store_images` instead."""
     data = reader.image_bytes(cam, t_ns)
-    if size is None:
-        info = next((c for c in reader.cameras if c.name == cam), None)
-        return data, (info.width if info else 0), (info.height if info else 0)
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if img is None:
         raise DriveCoreError(f"log {reader.log_id}: image {cam}@{t_ns} does not decode")
@@ -183,7 +180,8 @@ def write_log_rows(
             ids = []
             for cam, t in r["image_refs"]:
                 k = (cam, int(t))
-                if k not in cache:
+                if k not in cache:  # resized images only: pass-through ones are all cached above
+                    assert cfg.image_size is not None
                     data, w, h = _image_bytes(reader, cam, int(t), cfg.image_size)
                     cache[k] = lw.add_image(data, camera=cam, t_ns=int(t), width=w, height=h)
                 ids.append(cache[k])
@@ -210,7 +208,7 @@ def _shared_images(
     known: dict[str, dict[tuple[str, int], str]],
 ) -> dict[str, list[str]]:
     """Per log, the ids of its selected rows' images that a log earlier in log-id order uses
-    too (identical bytes: the store's sha256). The dataset stores each image once, in the first
+    too (identical bytes: the same store digest). The dataset stores each image once, in the first
     log's image shard; telling each log up front lets its image part be final as written, so
     the merge links every part instead of rewriting the ones with a few repeated images.
     ``known``: per log, (camera, t_ns) -> id as phase 1 found them (else read from the index)."""

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import textwrap
 from collections.abc import Sequence
@@ -268,8 +267,9 @@ def _short_lived_allocators() -> None:
     neither library is loaded yet (never when called in-process by a program that uses them),
     and an explicit setting of either variable is kept. Outputs do not depend on it."""
     if "numpy" not in sys.modules and "pyarrow" not in sys.modules:
-        os.environ.setdefault("NUMPY_MADVISE_HUGEPAGE", "0")
-        os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", "system")
+        from drivevqa._allocators import use_short_lived_allocators
+
+        use_short_lived_allocators()
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -81,7 +81,7 @@ class LogCandidates:
     log_id: str
     rows: list[dict[str, Any]]
     counts: dict[str, int]
-    # (camera, t_ns) -> content id (sha256) of the candidates' images, from the store's index
+    # (camera, t_ns) -> content id (the store's image digest) of the candidates' images, from the store's index
     image_ids: dict[tuple[str, int], str] = field(default_factory=dict)
 
 

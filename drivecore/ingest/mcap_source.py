@@ -195,7 +195,7 @@ def read_mcap(
                     r = ("unknown_type", f"unknown_type:{typ}")
                 else:
                     wire = (
-                        compressed_image_reader(schema.name, schema.data)
+                        compressed_image_reader(typ, schema.data)
                         if role == "camera_image" and ch.message_encoding == "protobuf" and schema is not None
                         else None
                     )

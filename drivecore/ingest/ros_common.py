@@ -96,6 +96,8 @@ _TURN = {2: int(TurnIndicator.LEFT), 3: int(TurnIndicator.RIGHT)}
 
 
 _MISSING = object()
+# an object of on_objects whose pose is not finite, as on_object_tuples drops (and counts) it
+_DROPPED_OBJECT = ("", 0.0, *([math.nan] * 9))
 
 
 # (message class, attribute name) -> whether _pb_lacks; bounded by the message types and field
@@ -526,14 +528,11 @@ class LogAssembler:
             # read in this order, stopping at the first non-finite value (a pose that is not
             # finite drops the object, whatever its other fields hold)
             x = float(r["x"])
-            if not math.isfinite(x):
-                tuples.append((None, 0.0, nan, nan, nan, nan, nan, nan, nan, nan, nan))
-                continue
-            y = float(r["y"])
+            y = float(r["y"]) if math.isfinite(x) else nan
             z = float(r["z"]) if math.isfinite(y) else nan
             yaw = float(r["yaw"]) if math.isfinite(z) else nan
             if not math.isfinite(yaw):
-                tuples.append((None, 0.0, nan, nan, nan, nan, nan, nan, nan, nan, nan))
+                tuples.append(_DROPPED_OBJECT)  # counted by on_object_tuples
                 continue
             vx, vy = r.get("vx"), r.get("vy")
             tuples.append(
@@ -562,7 +561,7 @@ class LogAssembler:
         t = int(t_ns)
         isfinite, obs = math.isfinite, self.agent_obs
         for aid, typ, x, y, z, yaw, length, width, height, vx, vy in rows:
-            if aid is None or not (isfinite(x) and isfinite(y) and isfinite(z) and isfinite(yaw)):
+            if not (isfinite(x) and isfinite(y) and isfinite(z) and isfinite(yaw)):
                 self.count("agent_pose_nonfinite")
                 continue
             track = obs.get(aid)
@@ -1204,9 +1203,7 @@ def _h_autoware_objects(asm: LogAssembler, role: str, cam: str | None, msg: Any,
 
 
 @functools.lru_cache(maxsize=256)
-@functools.lru_cache(maxsize=1024)
 def _parse_type(name: str) -> AgentType:
-    # cached: a recording repeats a handful of category names on every box of every frame
     return AgentType.parse(name)
 
 

@@ -347,9 +347,9 @@ class LogWriter:
         # is a view of the read buffer (no copy; :func:`_binary_column`).
         want: dict[str, tuple[str, int]] = {}
         for cam, t in uniq:
-            sha = rows[(cam, t)][2]
-            if sha not in self._elsewhere and sha not in self._images:
-                want.setdefault(sha, (cam, t))
+            iid = rows[(cam, t)][2]
+            if iid not in self._elsewhere and iid not in self._images:
+                want.setdefault(iid, (cam, t))
         order = sorted(want.values(), key=lambda k: (k[1], k[0]))
         data, bounds = reader.read_images(order)
         view = memoryview(data).toreadonly()
@@ -357,23 +357,21 @@ class LogWriter:
         got = {k: (b[i], b[i + 1]) for i, k in enumerate(order)}
         ids: dict[tuple[str, int], str] = {}
         for cam, t in uniq:
-            _, _, sha, fmt, w, h = rows[(cam, t)]
+            _, _, iid, fmt, w, h = rows[(cam, t)]
             if sizes is not None and cam in sizes:
                 w, h = sizes[cam]
             span = got.get((cam, t))
-            if span is None:  # stored elsewhere, or the same bytes as an image added before
-                if sha in self._images or sha in self._elsewhere:
-                    ids[(cam, t)] = self._add_known(sha, cam, t, w, h, fmt)
-                    continue
-                raise AssertionError("unreachable: every other image was read")  # pragma: no cover
+            if span is None:  # not read: stored elsewhere, or bytes added before (earlier in uniq)
+                ids[(cam, t)] = self._add_known(iid, cam, t, w, h, fmt)
+                continue
             blob = view[span[0] : span[1]]
             # the format as the header says (what add_image records), the size as given
             if w and h:
                 f = sniff(blob[:32])[0]
             else:
                 f, w, h = sniff(blob)
-            ids[(cam, t)] = self.add_image(blob, cam, t, w, h, f or "bin", known_id=sha)
-            self._spans[sha] = (data, span[0], span[1])
+            ids[(cam, t)] = self.add_image(blob, cam, t, w, h, f or "bin", known_id=iid)
+            self._spans[iid] = (data, span[0], span[1])
         return [ids[k] for k in refs]
 
     def _add_known(self, iid: str, camera: str, t_ns: int, width: int, height: int, fmt: str) -> str:

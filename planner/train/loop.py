@@ -297,58 +297,63 @@ def train(
         cfg.seed,
         prefetch,
     )
-    for step in range(start, end):
-        lr = lr_at(cfg, step)
-        for g in opt.param_groups:
-            g["lr"] = lr
-        total = 0.0
-        parts: dict[str, float] = {}
-        for micro in range(cfg.grad_accum):
-            batch = to_device(next(batches), device)
-            sync = (
-                contextlib.nullcontext() if (world == 1 or micro == cfg.grad_accum - 1) else module.no_sync()
-            )  # type: ignore[operator]
-            amp = torch.autocast("cuda", dtype=torch.bfloat16) if use_bf16 else contextlib.nullcontext()
-            with sync, amp:
-                loss, p = module(batch)
-                (loss / cfg.grad_accum).backward()
-            total += float(loss.detach()) / cfg.grad_accum
-            for k, v in p.items():
-                parts[k] = parts.get(k, 0.0) + v / cfg.grad_accum
-            seen += cfg.batch_size // world
-        if world > 1:  # log the global-batch loss, not rank 0's share
-            t_loss = torch.tensor([total], dtype=torch.float64, device=device)
-            torch.distributed.all_reduce(t_loss)
-            total = float(t_loss) / world
-        gnorm = (
-            torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip) if cfg.grad_clip > 0 else torch.zeros(())
-        )
-        opt.step()
-        opt.zero_grad(set_to_none=True)
-        result.losses.append(total)
-        done = step + 1
-        if csv_log is not None and (done % cfg.log_every == 0 or done == end):
-            rate = seen * world / max(time.perf_counter() - t0, 1e-9)
-            csv_log.add(
-                {
-                    "step": done,
-                    "lr": lr,
-                    "loss": total,
-                    "grad_norm": float(gnorm),
-                    "samples_per_s": rate,
-                    **parts,
-                }
+    # closed on any exit, so a failing step also stops the prefetch thread
+    with contextlib.closing(batches):
+        for step in range(start, end):
+            lr = lr_at(cfg, step)
+            for g in opt.param_groups:
+                g["lr"] = lr
+            total = 0.0
+            parts: dict[str, float] = {}
+            for micro in range(cfg.grad_accum):
+                batch = to_device(next(batches), device)
+                sync = (
+                    contextlib.nullcontext()
+                    if (world == 1 or micro == cfg.grad_accum - 1)
+                    else module.no_sync()
+                )  # type: ignore[operator]
+                amp = torch.autocast("cuda", dtype=torch.bfloat16) if use_bf16 else contextlib.nullcontext()
+                with sync, amp:
+                    loss, p = module(batch)
+                    (loss / cfg.grad_accum).backward()
+                total += float(loss.detach()) / cfg.grad_accum
+                for k, v in p.items():
+                    parts[k] = parts.get(k, 0.0) + v / cfg.grad_accum
+                seen += cfg.batch_size // world
+            if world > 1:  # log the global-batch loss, not rank 0's share
+                t_loss = torch.tensor([total], dtype=torch.float64, device=device)
+                torch.distributed.all_reduce(t_loss)
+                total = float(t_loss) / world
+            gnorm = (
+                torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+                if cfg.grad_clip > 0
+                else torch.zeros(())
             )
-        if val_source is not None and cfg.eval_every and done % cfg.eval_every == 0 and rank == 0:
-            ev = {
-                "step": done,
-                **evaluate(module.module if world > 1 else module, adapter, val_source, cfg, device),
-            }  # type: ignore[arg-type]
-            result.val.append(ev)
-            _append_val(run_dir, ev)
-        if rank == 0 and cfg.ckpt_every and done % cfg.ckpt_every == 0 and done < end:
-            _checkpoint(run_dir, model, cfg, done, opt, csv_log)
-    batches.close()
+            opt.step()
+            opt.zero_grad(set_to_none=True)
+            result.losses.append(total)
+            done = step + 1
+            if csv_log is not None and (done % cfg.log_every == 0 or done == end):
+                rate = seen * world / max(time.perf_counter() - t0, 1e-9)
+                csv_log.add(
+                    {
+                        "step": done,
+                        "lr": lr,
+                        "loss": total,
+                        "grad_norm": float(gnorm),
+                        "samples_per_s": rate,
+                        **parts,
+                    }
+                )
+            if val_source is not None and cfg.eval_every and done % cfg.eval_every == 0 and rank == 0:
+                ev = {
+                    "step": done,
+                    **evaluate(module.module if world > 1 else module, adapter, val_source, cfg, device),
+                }  # type: ignore[arg-type]
+                result.val.append(ev)
+                _append_val(run_dir, ev)
+            if rank == 0 and cfg.ckpt_every and done % cfg.ckpt_every == 0 and done < end:
+                _checkpoint(run_dir, model, cfg, done, opt, csv_log)
     result.step = end
     result.samples_per_s = seen * world / max(time.perf_counter() - t0, 1e-9)
     if rank == 0:

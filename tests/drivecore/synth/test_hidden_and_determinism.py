@@ -150,15 +150,15 @@ def test_cli_unwritable_output_is_one_line(tmp_path: Path, capsys: pytest.Captur
 
 
 def _dies_on_log_1(cfg: SynthConfig, log_index: int, render: bool):  # type: ignore[no-untyped-def]
-    """Run in a worker process in place of the real builder: exits like an out-of-memory kill."""
+    """Run in a worker process in place of the real builder: exits like an out-of-memory kill.
+    (The worker imports the module afresh, so its ``_built_log`` is the real one.)"""
     import os
 
-    from drivecore.synth.generate import build_log
+    from drivecore.synth.generate import _built_log
 
     if log_index == 1:
         os._exit(137)
-    res, lg, images, visibility = build_log(cfg, log_index, render)
-    return lg, images, visibility, res.sidecar
+    return _built_log(cfg, log_index, render)
 
 
 def test_a_dead_worker_is_one_clear_error(tmp_path: Path, monkeypatch) -> None:
