@@ -48,6 +48,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from drivecore.atomic_io import atomic_write_json
+from drivecore.direct_io import DirectFile
 from drivecore.errors import StoreError
 from drivecore.hashing import IMAGE_DIGEST, IMAGE_DIGEST_BYTES, file_sha256, image_digest
 from drivecore.schema import (
@@ -233,7 +234,8 @@ class LogWriter:
         if self.stage.exists():
             shutil.rmtree(self.stage)
         self.stage.mkdir(parents=True)
-        self._bin = open(self.stage / "images.bin", "wb")
+        # bulk bytes written once and not read back here: past the page cache where possible
+        self._bin = DirectFile(self.stage / "images.bin")
         self._offset = 0
         self._index = _ImageIndex()
 
@@ -259,8 +261,8 @@ class LogWriter:
         else:
             buf = memoryview(data).cast("B")
         digest = image_digest(buf)
-        # written at once, while the bytes are still in the CPU cache (batching them into
-        # writev calls measured no faster here: the batched bytes are cold when written)
+        # copied into the file's aligned write block at once, while the bytes are still in the
+        # CPU cache (the block goes to the disk on a background thread: drivecore.direct_io)
         self._bin.write(buf)
         n = len(buf)
         self._index.add(camera, t, fmt, int(width), int(height), digest, self._offset, n)
@@ -268,8 +270,7 @@ class LogWriter:
         return ImageRecord(camera, t, fmt, int(width), int(height), None, digest.hex())
 
     def abort(self) -> None:
-        if not self._bin.closed:
-            self._bin.close()
+        self._bin.abort()
         shutil.rmtree(self.stage, ignore_errors=True)
 
     def finish(self, log: Log) -> Path:
@@ -279,7 +280,7 @@ class LogWriter:
         for im in log.images:
             if im.data is not None and not self._index.has(im.camera, int(im.t_ns)):
                 self.add_image(im.camera, im.t_ns, im.data, im.format, im.width, im.height)
-        self._bin.flush()
+        self._bin.finish()
         # images.bin must be on disk before the manifest says the log is complete; the fsync
         # waits on the disk without the GIL, so it runs beside the table writes below
         sync_error: list[BaseException] = []

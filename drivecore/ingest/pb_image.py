@@ -73,7 +73,11 @@ def _timestamp_ns(buf: memoryview, seconds: int, nanos: int) -> tuple[int, int]:
     """Merge one encoded google.protobuf.Timestamp into (seconds, nanos)."""
     i, n = 0, len(buf)
     while i < n:
-        tag, i = _varint(buf, i, n)
+        tag = buf[i]
+        if tag < 0x80:
+            i += 1
+        else:
+            tag, i = _varint(buf, i, n)
         field, wire = tag >> 3, tag & 7
         if field == 1 and wire == 0:
             v, i = _varint(buf, i, n)
@@ -127,12 +131,22 @@ def compressed_image_reader(schema_name: str, schema_data: bytes) -> Callable[[A
         fmt: Any = b""
         data = buf[0:0]
         while i < n:
-            tag, i = _varint(buf, i, n)
+            # one-byte varints (every tag here, and the short lengths) read inline: a call per
+            # varint was most of this function's time
+            tag = buf[i]
+            if tag < 0x80:
+                i += 1
+            else:
+                tag, i = _varint(buf, i, n)
             field, wire = tag >> 3, tag & 7
             if wire != 2:
                 i = _skip(buf, i, n, wire)  # unknown field (ours are all length-delimited)
                 continue
-            ln, i = _varint(buf, i, n)
+            if i < n and buf[i] < 0x80:
+                ln = buf[i]
+                i += 1
+            else:
+                ln, i = _varint(buf, i, n)
             end = i + ln
             if end > n:
                 raise WireFormatError("field runs past the message")

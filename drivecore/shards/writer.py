@@ -30,6 +30,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from drivecore.atomic_io import atomic_open, atomic_write_json, clean_temp_files
+from drivecore.direct_io import DirectFile
 from drivecore.hashing import canonical_json, file_sha256, fingerprint, sha256_hex, stable_id
 from drivecore.provenance import generator_info, library_versions
 from drivecore.schema import NUPLAN_CAMERAS, ImageRecord
@@ -186,12 +187,17 @@ def _write_table_part(path: Path, table: pa.Table, durable: bool = False, **kw: 
     """:func:`_write_part` of ``table`` as Parquet (``kw``: the writer options), written and
     hashed in one pass; returns (bytes, sha256 hex). The bytes are those of :func:`_table_bytes`."""
     tmp = path.with_name(f".tmp-{path.name}.{os.getpid()}")
-    with open(tmp, "wb") as f:
-        sink = _HashingSink(f)
-        pq.write_table(table, sink, **kw)
-        f.flush()
-        if durable:
-            os.fsync(f.fileno())
+    if durable:
+        # an image part: megabytes written once and linked into the dataset, not read back
+        # here, so past the page cache where the system allows (drivecore.direct_io)
+        with DirectFile(tmp) as df:
+            sink = _HashingSink(df)
+            pq.write_table(table, sink, **kw)
+            df.sync()
+    else:
+        with open(tmp, "wb") as f:
+            sink = _HashingSink(f)
+            pq.write_table(table, sink, **kw)
     os.replace(tmp, path)
     return sink.size, sink.sha256.hexdigest()
 
