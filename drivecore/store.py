@@ -51,6 +51,7 @@ from drivecore.atomic_io import atomic_write_json
 from drivecore.direct_io import DirectFile
 from drivecore.errors import StoreError
 from drivecore.hashing import IMAGE_DIGEST, IMAGE_DIGEST_BYTES, file_sha256, image_digest
+from drivecore.parquet_io import read_small_parquet
 from drivecore.schema import (
     AGENT_STATE_FIELDS,
     CONTROL_FIELDS,
@@ -494,6 +495,7 @@ class LogReader:
 
     def __init__(self, folder: Path) -> None:
         self.folder = Path(folder)
+        self.image_index_checked = False  # set by check_image_index
         mpath = self.folder / "manifest.json"
         if not mpath.exists():
             raise StoreError(f"{self.folder}: incomplete log (no manifest.json); rerun the ingest")
@@ -592,10 +594,7 @@ class LogReader:
         return Route(list(r["lane_ids"]), list(r["roadblock_ids"]), None if goal is None else tuple(goal))
 
     def _table(self, name: str) -> pa.Table:
-        # ParquetFile.read skips the dataset-discovery layer of read_table (about 2x faster for
-        # the small per-log tables); for a small local file, the coalescing pre-buffer and the
-        # thread pool cost more than they save (about half the CPU of a log's table reads)
-        return pq.ParquetFile(self.folder / name, pre_buffer=False).read(use_threads=False)
+        return read_small_parquet(self.folder / name)
 
     @functools.cached_property
     def ego(self) -> EgoTrack:
@@ -773,7 +772,9 @@ class LogReader:
         ``images.parquet`` must hash to the manifest's sha256 (a small file) and ``images.bin``
         must have the manifest's size. The image bytes themselves are not rehashed (their
         digests were taken by the store writer from the bytes it wrote; :meth:`verify` rehashes
-        them). Raises :class:`StoreError` naming the file."""
+        them). Raises :class:`StoreError` naming the file. Checked once per reader."""
+        if self.image_index_checked:
+            return
         files = self.manifest.get("files", {})
         idx, blob = files.get("images.parquet"), files.get("images.bin")
         if idx is None or blob is None:
@@ -784,6 +785,7 @@ class LogReader:
         b = self.folder / "images.bin"
         if not b.is_file() or b.stat().st_size != blob["bytes"]:
             raise StoreError(f"{b}: size does not match the manifest (corrupt or truncated)")
+        self.image_index_checked = True
 
     def read_images(self, keys: Iterable[tuple[str, int]]) -> tuple[np.ndarray, np.ndarray]:
         """The encoded bytes of several images, (camera, t_ns) each, gathered into one buffer

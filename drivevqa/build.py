@@ -91,13 +91,14 @@ def _phase1(args: tuple[str, DriveVQAConfig]) -> LogCandidates:
 
 def _phase1_here(reader: LogReader, cfg: DriveVQAConfig) -> LogCandidates:
     """Phase 1 of one log in this process (one worker): on a reader of its own, so the log's
-    tables are freed with it, but the image index it read is handed to ``reader``, which
-    writes the log's images in phase 3 (the index is read once, not twice)."""
+    tables are freed with it, but the image index it read (and checked) is handed to
+    ``reader``, which writes the log's images in phase 3 (read and checked once, not twice)."""
     fresh = LogReader(reader.folder)
     cands = _describe_log(fresh, cfg)
     # functools.cached_property keeps its value in the instance __dict__
     if "image_rows" in fresh.__dict__ and "image_rows" not in reader.__dict__:
         reader.__dict__["image_rows"] = fresh.__dict__["image_rows"]
+        reader.image_index_checked = reader.image_index_checked or fresh.image_index_checked
     return cands
 
 

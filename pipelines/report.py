@@ -30,15 +30,19 @@ def _plt() -> Any:
     return plt
 
 
-def preload_plotting() -> None:
-    """Import matplotlib (with the Agg backend) now, e.g. while training leaves a core idle, so
-    that the report does not pay for it; it has no other effect."""
-    _plt()
-
-
 # PNG bytes of figures rendered ahead of the report (:func:`render_dataset_figures`), by a key of
 # everything the figure is drawn from; the report takes them instead of drawing them again
 _AHEAD: dict[str, bytes] = {}
+
+
+def _write_ahead(path: Path, key: str, ahead: dict[str, bytes] | None) -> Path | None:
+    """Write the figure ``path`` from the bytes rendered ahead under ``key`` (used once); None
+    when there are none, or when this call itself renders ahead (``ahead`` given)."""
+    png = _AHEAD.pop(key, None) if ahead is None else None
+    if png is None:
+        return None
+    path.write_bytes(png)
+    return path
 
 
 def _emit(path: Path, key: str, render: Callable[[], bytes], ahead: dict[str, bytes] | None) -> Path:
@@ -48,8 +52,9 @@ def _emit(path: Path, key: str, render: Callable[[], bytes], ahead: dict[str, by
         if key not in ahead:
             ahead[key] = render()
         return path
-    png = _AHEAD.pop(key, None)
-    path.write_bytes(png if png is not None else render())
+    done = _write_ahead(path, key, ahead)
+    if done is None:
+        path.write_bytes(render())
     return path
 
 
@@ -107,9 +112,9 @@ def _montage(path: Path, ds_dir: Path, k: int = 3, ahead: dict[str, bytes] | Non
     dataset alone, so keyed by its manifest."""
     manifest = hashlib.sha256((ds_dir / "manifest.json").read_bytes()).hexdigest()
     key = json.dumps(["montage", path.name, str(ds_dir), manifest, k])
-    if ahead is None and key in _AHEAD:  # rendered ahead: no need to read the rows again
-        path.write_bytes(_AHEAD.pop(key))
-        return path
+    done = _write_ahead(path, key, ahead)
+    if done is not None:  # rendered ahead: no need to read the rows again
+        return done
     picks = [r for r in _rows(ds_dir, 200) if r.get("image_ids")][:k]
     if not picks:
         return None

@@ -768,8 +768,8 @@ def run(cfg: PipelineConfig, force: Sequence[str] = (), quiet: bool = False) -> 
                 train = side.submit(stage_train, *args, on_last_stage=last_stage.set)
                 # exports and cards wait for the core that the two training processes free when
                 # only stage 3 is left (or for the stage's end: skipped, failed)
-                while not last_stage.wait(0.05) and not train.done():
-                    pass
+                train.add_done_callback(lambda _: last_stage.set())
+                last_stage.wait()
             else:
                 stage_train(*args)
         if d.exports:
@@ -777,11 +777,10 @@ def run(cfg: PipelineConfig, force: Sequence[str] = (), quiet: bool = False) -> 
         stage_cards(st, datasets, ups)
         if train is not None:
             if cfg.report and not train.done():
-                from pipelines.report import preload_plotting, render_dataset_figures
+                from pipelines.report import render_dataset_figures
 
-                # while stage 3 leaves a core free: matplotlib's import and the report's dataset
-                # figures (drawn from the datasets alone; the report writes these same bytes)
-                preload_plotting()
+                # while stage 3 leaves a core free: the report's dataset figures (matplotlib's
+                # import included; drawn from the datasets alone, the report writes these bytes)
                 render_dataset_figures(st, datasets)
             train.result()
         st.in_stage_order()

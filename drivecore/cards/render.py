@@ -8,10 +8,10 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import pyarrow.parquet as pq
 import yaml
 
 from drivecore.atomic_io import atomic_write_text
+from drivecore.parquet_io import read_small_parquet
 from drivecore.shards.layout import CARD, read_manifest
 
 _TOP_ANSWERS = 10
@@ -57,9 +57,8 @@ def dataset_statistics(dataset_dir: str | Path, manifest: Mapping[str, Any] | No
     for rec in m["shards"]:
         if not want:
             break
-        # one small read per shard: no pre-buffering or thread pool (they cost more than they
-        # save on a few columns of a shard, and this runs serially at the end of every build)
-        t = pq.ParquetFile(root / rec["path"], pre_buffer=False).read(columns=want, use_threads=False)
+        # a few columns of each shard (this runs serially at the end of every build)
+        t = read_small_parquet(root / rec["path"], columns=want)
         tasks = t.column("task").to_pylist() if "task" in want else ["all"] * t.num_rows
         if "answer" in want:
             for task, ans in zip(tasks, t.column("answer").to_pylist()):
@@ -71,8 +70,7 @@ def dataset_statistics(dataset_dir: str | Path, manifest: Mapping[str, Any] | No
                 d[str(g)] = d.get(str(g), 0) + 1
     cameras: dict[str, int] = {}
     for rec in m.get("image_shards", []):
-        f = pq.ParquetFile(root / rec["path"], pre_buffer=False)
-        for cam in f.read(columns=["camera"], use_threads=False).column(0).to_pylist():
+        for cam in read_small_parquet(root / rec["path"], columns=["camera"]).column(0).to_pylist():
             cameras[cam] = cameras.get(cam, 0) + 1
     return {
         "answers": {

@@ -29,9 +29,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from drivecore.atomic_io import atomic_open, atomic_write_json, clean_temp_files
+from drivecore.atomic_io import atomic_write_json, clean_temp_files
 from drivecore.direct_io import DirectFile
 from drivecore.hashing import canonical_json, file_sha256, fingerprint, sha256_hex, stable_id
+from drivecore.parquet_io import read_small_parquet
 from drivecore.provenance import generator_info, library_versions
 from drivecore.schema import NUPLAN_CAMERAS, ImageRecord
 from drivecore.shards.columns import Columns, TensorSpec, row_nbytes, rows_to_table
@@ -133,13 +134,6 @@ def _contiguous(spans: Sequence[tuple[Any, int, int] | None], n: int) -> pa.Buff
     return pa.py_buffer(base)[start:end]
 
 
-def _read_part(path: Path, columns: Sequence[str] | None = None) -> pa.Table:
-    """A local part file: ParquetFile.read, without the dataset-discovery layer of read_table,
-    the coalescing pre-buffer and the thread pool (each costs more than it saves on a small
-    local file)."""
-    return pq.ParquetFile(path, pre_buffer=False).read(columns=columns, use_threads=False)
-
-
 def _write_part(path: Path, data: pa.Buffer, durable: bool = False) -> None:
     """Temp file + rename. Row parts skip the fsync: they only need to survive a killed process
     (a machine crash can at worst truncate one, which the merge detects by size). Image parts
@@ -183,21 +177,17 @@ class _HashingSink:
         self.closed = True
 
 
-def _write_table_part(path: Path, table: pa.Table, durable: bool = False, **kw: Any) -> tuple[int, str]:
-    """:func:`_write_part` of ``table`` as Parquet (``kw``: the writer options), written and
-    hashed in one pass; returns (bytes, sha256 hex). The bytes are those of :func:`_table_bytes`."""
+def _write_parquet(path: Path, table: pa.Table, **kw: Any) -> tuple[int, str]:
+    """Write ``table`` as Parquet (``kw``: the writer options) to ``path`` durably: a temp file
+    beside it, hashed on the way, fsynced, renamed into place. Returns (bytes, sha256 hex); the
+    bytes are those of :func:`_table_bytes`. The one write path of image parts and shards: they
+    are megabytes written once and not read back here, so past the page cache where the system
+    allows (:mod:`drivecore.direct_io`)."""
     tmp = path.with_name(f".tmp-{path.name}.{os.getpid()}")
-    if durable:
-        # an image part: megabytes written once and linked into the dataset, not read back
-        # here, so past the page cache where the system allows (drivecore.direct_io)
-        with DirectFile(tmp) as df:
-            sink = _HashingSink(df)
-            pq.write_table(table, sink, **kw)
-            df.sync()
-    else:
-        with open(tmp, "wb") as f:
-            sink = _HashingSink(f)
-            pq.write_table(table, sink, **kw)
+    with DirectFile(tmp) as df:
+        sink = _HashingSink(df)
+        pq.write_table(table, sink, **kw)
+        df.sync()
     os.replace(tmp, path)
     return sink.size, sink.sha256.hexdigest()
 
@@ -761,8 +751,8 @@ class DatasetWriter:
         files = {"rows": {"bytes": rows_data.size}}
         if ims:
             # Written once, already in its final form: the merge links it into images/ (no copy).
-            size, digest = _write_table_part(
-                self._logs_dir / f"{key}.images.parquet", img_table, durable=True, **_image_parquet_kw()
+            size, digest = _write_parquet(
+                self._logs_dir / f"{key}.images.parquet", img_table, **_image_parquet_kw()
             )
             files["images"] = {"bytes": size, "sha256": digest}
         marker = {
@@ -856,7 +846,7 @@ class DatasetWriter:
     def _check_unique_sample_ids(self, markers: Mapping[str, dict[str, Any]]) -> None:
         owner: dict[str, str] = {}
         for key in sorted(markers, key=lambda k: markers[k]["log_id"]):
-            t = _read_part(self._logs_dir / f"{key}.rows.parquet", columns=[SAMPLE_ID])
+            t = read_small_parquet(self._logs_dir / f"{key}.rows.parquet", columns=[SAMPLE_ID])
             lid = markers[key]["log_id"]
             for sid in t.column(0).to_pylist():
                 other = owner.setdefault(sid, lid)
@@ -1032,7 +1022,7 @@ def _write_shard(
     kind = "images" if images else "rows"
     for piece in entry["pieces"]:
         key = piece[0]
-        part = _read_part(w._logs_dir / f"{key}.{kind}.parquet")
+        part = read_small_parquet(w._logs_dir / f"{key}.{kind}.parquet")
         if images:
             tables.append(part.take(pa.array(piece[1], type=pa.int64())))
         else:
@@ -1044,20 +1034,14 @@ def _write_shard(
             w.root / entry["path"], f"plan expects {entry['rows']} rows, parts gave {table.num_rows}"
         )
     if images:
-        data = _table_bytes(table, **_image_parquet_kw())
+        kw = _image_parquet_kw()
     else:
-        nbytes = int(np.sum(row_nbytes(table))) if table.num_rows else 0
-        data = _table_bytes(table, **_sample_parquet_kw(table, nbytes))
+        kw = _sample_parquet_kw(table, int(np.sum(row_nbytes(table))) if table.num_rows else 0)
     path = w.root / entry["path"]
-    with atomic_open(path, "wb") as f:
-        f.write(memoryview(data))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    size, digest = _write_parquet(path, table, **kw)
     os.chmod(path, _PUBLIC_MODE)
-    rec: dict[str, Any] = {
-        "path": entry["path"],
-        "rows": table.num_rows,
-        "bytes": data.size,
-        "sha256": hashlib.sha256(memoryview(data)).hexdigest(),
-    }
+    rec: dict[str, Any] = {"path": entry["path"], "rows": table.num_rows, "bytes": size, "sha256": digest}
     if not images:
         rec["split"] = entry["split"]
         rec["counts"] = {}

@@ -38,16 +38,22 @@ def _renderer_available() -> bool:
     return True
 
 
-def synth_cameras(cfg: SynthConfig) -> list[CameraInfo]:
-    """The camera rig of ``cfg`` (its rig name and image size)."""
-    from drivecore.synth.render import RigConfig, make_rig
+def _rig_config(cfg: SynthConfig) -> Any:
+    from drivecore.synth.render import RigConfig
 
     kw: dict[str, Any] = {}
     if cfg.image_width:
         kw["width"] = cfg.image_width
     if cfg.image_height:
         kw["height"] = cfg.image_height
-    return make_rig(cfg.cameras, RigConfig(**kw))
+    return RigConfig(**kw)
+
+
+def synth_cameras(cfg: SynthConfig) -> list[CameraInfo]:
+    """The camera rig of ``cfg`` (its rig name and image size)."""
+    from drivecore.synth.render import make_rig
+
+    return make_rig(cfg.cameras, _rig_config(cfg))
 
 
 def _extras_fn(extras: AgentTracks) -> Callable[[int, int], list[Any]]:
@@ -94,8 +100,9 @@ def frame_renderer(cfg: SynthConfig) -> Any:
     render-only objects) hold pure functions of their keys."""
     from drivecore.synth.render import Renderer
 
-    # the rig and the render options are functions of these fields alone
-    key = repr((cfg.cameras, cfg.image_width, cfg.image_height, cfg.camera_hz))
+    # keyed by what the rig and the render options are built from (cheap frozen configs), so
+    # the key follows those builders instead of a hand-kept list of cfg fields
+    key = repr((cfg.cameras, _rig_config(cfg), _render_config(cfg)))
     cached: tuple[str, Any] | None = getattr(_RENDERERS, "last", None)
     if cached is None or cached[0] != key:
         cached = _RENDERERS.last = (key, Renderer(synth_cameras(cfg), _render_config(cfg)))

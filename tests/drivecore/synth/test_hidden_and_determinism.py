@@ -139,6 +139,18 @@ def test_workers_give_the_same_output_as_one_process(tmp_path: Path, fmt: str) -
     assert ta == tb and len([k for k in ta if k.endswith(".hidden.json")]) == 3
 
 
+def test_rendering_workers_give_the_same_bytes_as_one_process(tmp_path: Path) -> None:
+    """Cameras rendered in worker processes (each with its own renderer) give the JPEG bytes of
+    one process's renderer."""
+    pytest.importorskip("drivecore.synth.render")
+    cfg = SynthConfig(seed=5, n_logs=2, duration_s=1.0, image_width=160, image_height=90, camera_hz=2.0)
+    generate(cfg, tmp_path / "one", "store", progress=False)
+    generate(cfg, tmp_path / "two", "store", progress=False, workers=2)
+    ta, tb = _tree_bytes(tmp_path / "one"), _tree_bytes(tmp_path / "two")
+    assert ta == tb
+    assert sum(len(v) for k, v in ta.items() if k.endswith("images.bin")) > 10_000
+
+
 def test_cli_unwritable_output_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     blocker = tmp_path / "file"
     blocker.write_text("x")
