@@ -23,8 +23,11 @@ from __future__ import annotations
 
 import io
 import struct
+import threading
 from collections.abc import Callable, Iterator
 from typing import IO, Any
+
+import numpy as np
 
 _crc32: Callable[[Any], int]
 try:
@@ -90,15 +93,27 @@ def parse_record(op: int, body: bytes | memoryview) -> Any:
     return _record_class(op).read(ReadDataStream(io.BytesIO(body)))
 
 
+_LOCAL = threading.local()
+
+
+def _zstd() -> Any:
+    """This thread's zstd decompressor: one per thread (they are not thread-safe), reused for
+    every chunk, as a new one costs about as much as decompressing a small chunk."""
+    d = getattr(_LOCAL, "zstd", None)
+    if d is None:
+        import zstandard
+
+        d = _LOCAL.zstd = zstandard.ZstdDecompressor()
+    return d
+
+
 def decompress(compression: str, data: memoryview, size: int) -> bytes:
     """A chunk's records, uncompressed (``size`` bytes as its header says), in a buffer of their
     own (``data`` may be a view into a read buffer that is reused for the next chunk)."""
     if compression == "":
         return bytes(data)
     if compression == "zstd":
-        import zstandard
-
-        return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+        return _zstd().decompress(data, max_output_size=size)
     if compression == "lz4":
         import lz4.frame
 
@@ -176,7 +191,7 @@ def scan(f: IO[bytes], size: int) -> Iterator[tuple[Any, ...]]:
     read = f.read
     # compressed chunk bodies are read into one reused buffer (a fresh multi-megabyte bytes per
     # chunk costs page faults); only the decompressed records outlive the next read
-    buf = bytearray()
+    buf = np.empty(0, np.uint8)
     while True:
         head = read(9)
         if len(head) < 9:
@@ -189,8 +204,10 @@ def scan(f: IO[bytes], size: int) -> Iterator[tuple[Any, ...]]:
             raise TruncatedRecord(pos, "record runs past the end of the file")
         if op == OP_CHUNK:
             if len(buf) < ln:
-                buf = bytearray(ln)
-            body = memoryview(buf)[:ln]
+                # uninitialised (a bytearray is zero-filled first: megabytes of memset per
+                # chunk size seen), with headroom so that slightly larger chunks fit
+                buf = np.empty(ln + (ln >> 3), np.uint8)
+            body = buf.data[:ln]
             if f.readinto(body) < ln:  # type: ignore[attr-defined]
                 raise TruncatedRecord(pos, "torn chunk")
             pos = end

@@ -485,7 +485,9 @@ class LogAssembler:
         if self.cameras and camera not in self.cameras:
             return
         hdr = self._jpeg_header.get(camera) if fmt == "jpeg" else None
-        if hdr is not None and data[: len(hdr)] == hdr:
+        # bytes(...) first: a memoryview compares item by item (~25 instructions a byte), bytes
+        # with one memcmp, and a JPEG header is hundreds of bytes
+        if hdr is not None and bytes(data[: len(hdr)]) == hdr:
             ok = b"\xff\xd9" in bytes(data[-64:])  # the rest of image_structure_ok's JPEG check
         else:
             ok = image_structure_ok(data, fmt)
