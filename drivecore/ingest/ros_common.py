@@ -1232,7 +1232,9 @@ def _h_scene_update(asm: LogAssembler, role: str, cam: str | None, msg: Any, log
     rows = []
     frame = asm.profile.world_frames[0]
     nan = math.nan
-    for e in msg.entities:
+    # [:] gives a list in one call: iterating a protobuf repeated field goes item by item and
+    # ends on a raised IndexError (twice per entity here, with its metadata loop)
+    for e in msg.entities[:]:
         cubes = e.cubes
         if not cubes:
             asm.count("scene_entity_without_cube")
@@ -1242,7 +1244,7 @@ def _h_scene_update(asm: LogAssembler, role: str, cam: str | None, msg: Any, log
         # the three metadata keys read here, the last of a repeated key winning (as in a dict)
         md = e.metadata
         category = vx = vy = None
-        for kv in md:
+        for kv in md[:]:
             key = kv.key
             if key == "category":
                 category = str(kv.value)
