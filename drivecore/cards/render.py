@@ -45,33 +45,66 @@ def _pct(n: int, total: int) -> str:
     return f"{100.0 * n / total:.1f}%" if total else "-"
 
 
-def dataset_statistics(dataset_dir: str | Path, manifest: Mapping[str, Any] | None = None) -> dict[str, Any]:
+STAT_COLUMNS = ("task", "answer", "complexity_grade")
+
+
+def shard_counts(table: Any) -> dict[str, Any]:
+    """The card's counts of one sample shard (a pyarrow table with any of :data:`STAT_COLUMNS`):
+    ``{"answers": {task: {answer: n}}, "complexity": {grade: n}}`` (JSON-able, so a writer can
+    keep them with the shard's record)."""
+    names = set(table.column_names)
+    answers: dict[str, dict[str, int]] = {}
+    complexity: dict[str, int] = {}
+    if "answer" in names:
+        tasks = table.column("task").to_pylist() if "task" in names else ["all"] * table.num_rows
+        for task, ans in zip(tasks, table.column("answer").to_pylist()):
+            d = answers.setdefault(str(task), {})
+            d[str(ans)] = d.get(str(ans), 0) + 1
+    if "complexity_grade" in names:
+        for g in table.column("complexity_grade").to_pylist():
+            complexity[str(g)] = complexity.get(str(g), 0) + 1
+    return {"answers": answers, "complexity": complexity}
+
+
+def dataset_statistics(
+    dataset_dir: str | Path,
+    manifest: Mapping[str, Any] | None = None,
+    *,
+    shard_stats: Sequence[Mapping[str, Any] | None] | None = None,
+    image_cameras: Mapping[str, int] | None = None,
+) -> dict[str, Any]:
     """Numbers computed from the shards: answer distributions (per task when a ``task`` column
-    exists), the complexity histogram (``complexity_grade``), images per camera, per split."""
+    exists), the complexity histogram (``complexity_grade``), images per camera, per split.
+
+    A writer that has just built the shards may pass what it counted on the way instead of
+    having them read back: ``shard_stats`` (:func:`shard_counts` of each sample shard, in the
+    manifest's order; None where unknown) and ``image_cameras`` (images per camera)."""
     root = Path(dataset_dir)
     m = manifest if manifest is not None else read_manifest(root)
     names = {c["name"] for c in m["columns"]["schema"]}
-    want = [c for c in ("task", "answer", "complexity_grade") if c in names]
+    want = [c for c in STAT_COLUMNS if c in names]
     answers: dict[str, dict[str, int]] = {}
     complexity: dict[str, dict[str, int]] = {}
-    for rec in m["shards"]:
+    for i, rec in enumerate(m["shards"]):
         if not want:
             break
-        # a few columns of each shard (this runs serially at the end of every build)
-        t = read_small_parquet(root / rec["path"], columns=want)
-        tasks = t.column("task").to_pylist() if "task" in want else ["all"] * t.num_rows
-        if "answer" in want:
-            for task, ans in zip(tasks, t.column("answer").to_pylist()):
-                d = answers.setdefault(str(task), {})
-                d[str(ans)] = d.get(str(ans), 0) + 1
+        known = shard_stats[i] if shard_stats is not None and i < len(shard_stats) else None
+        if known is None:
+            # a few columns of each shard (this runs serially at the end of every build)
+            known = shard_counts(read_small_parquet(root / rec["path"], columns=want))
+        for task, hist in known["answers"].items():
+            d = answers.setdefault(task, {})
+            for ans, n in hist.items():
+                d[ans] = d.get(ans, 0) + n
         if "complexity_grade" in want:
             d = complexity.setdefault(rec["split"], {})
-            for g in t.column("complexity_grade").to_pylist():
-                d[str(g)] = d.get(str(g), 0) + 1
-    cameras: dict[str, int] = {}
-    for rec in m.get("image_shards", []):
-        for cam in read_small_parquet(root / rec["path"], columns=["camera"]).column(0).to_pylist():
-            cameras[cam] = cameras.get(cam, 0) + 1
+            for g, n in known["complexity"].items():
+                d[g] = d.get(g, 0) + n
+    cameras: dict[str, int] = dict(image_cameras or {})
+    if image_cameras is None:
+        for rec in m.get("image_shards", []):
+            for cam in read_small_parquet(root / rec["path"], columns=["camera"]).column(0).to_pylist():
+                cameras[cam] = cameras.get(cam, 0) + 1
     return {
         "answers": {
             k: dict(sorted(v.items(), key=lambda kv: (-kv[1], kv[0]))) for k, v in sorted(answers.items())
@@ -145,13 +178,17 @@ def render_card_from_manifest(
     dataset_dir: str | Path,
     manifest: Mapping[str, Any],
     extra_sections: Mapping[str, Any] | None = None,
+    *,
+    shard_stats: Sequence[Mapping[str, Any] | None] | None = None,
+    image_cameras: Mapping[str, int] | None = None,
 ) -> str:
     """Render and write ``<dataset>/README.md`` from a manifest (used by the writer before it
-    writes the manifest); returns the text."""
+    writes the manifest); returns the text. ``shard_stats``, ``image_cameras``: counts the
+    writer already has (see :func:`dataset_statistics`); the same text as reading them."""
     root = Path(dataset_dir)
     m = manifest
     card: dict[str, Any] = dict(m.get("card") or {})
-    stats = dataset_statistics(root, m)
+    stats = dataset_statistics(root, m, shard_stats=shard_stats, image_cameras=image_cameras)
     counts = m["counts"]
     total = int(counts["total"])
     split_names = list(m["splits"]["names"])

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from drivecore.atomic_io import atomic_write_json, clean_temp_files
@@ -761,6 +762,8 @@ class DatasetWriter:
             "rows": table.num_rows,
             "row_nbytes": row_nbytes(table).tolist(),
             "images": [iid for _, _, iid in ims],
+            # the camera of each stored image, for the data card's counts (no read-back)
+            "image_cameras": [cam for _, cam, _ in ims],
             "files": files,
         }
         if shared:
@@ -899,7 +902,13 @@ class DatasetWriter:
         )
         from drivecore.cards import render_card_from_manifest
 
-        render_card_from_manifest(self.root, manifest)
+        # the card's counts from what the merge just built, not read back from the shards
+        render_card_from_manifest(
+            self.root,
+            manifest,
+            shard_stats=[r.get("card_counts") for r in records],
+            image_cameras=_image_camera_counts(plan["images"], markers),
+        )
         atomic_write_json(self.root / MANIFEST, manifest)
         os.chmod(self.root / MANIFEST, _PUBLIC_MODE)
         shutil.rmtree(self.parts, ignore_errors=True)
@@ -1014,6 +1023,22 @@ class DatasetWriter:
         }
 
 
+def _image_camera_counts(
+    entries: Sequence[Mapping[str, Any]], markers: Mapping[str, Any]
+) -> dict[str, int] | None:
+    """Images per camera over the planned image shards, from the log markers; None when a
+    marker does not list its images' cameras (written by an older version)."""
+    counts: dict[str, int] = {}
+    for e in entries:
+        for key, keep in e["pieces"]:
+            cams = markers[key].get("image_cameras")
+            if cams is None:
+                return None
+            for j in keep:
+                counts[cams[j]] = counts.get(cams[j], 0) + 1
+    return counts
+
+
 def _write_shard(
     w: DatasetWriter, entry: Mapping[str, Any], markers: Mapping[str, Any], images: bool
 ) -> dict[str, Any]:
@@ -1043,13 +1068,24 @@ def _write_shard(
     os.chmod(path, _PUBLIC_MODE)
     rec: dict[str, Any] = {"path": entry["path"], "rows": table.num_rows, "bytes": size, "sha256": digest}
     if not images:
+        from drivecore.cards.render import STAT_COLUMNS, shard_counts
+
+        rec["card_counts"] = shard_counts(table.select([c for c in STAT_COLUMNS if c in table.column_names]))
         rec["split"] = entry["split"]
-        rec["counts"] = {}
-        for col in w.count_by:
-            vals = table.column(col).to_pylist()
-            counts: dict[str, int] = {}
-            for v in vals:
-                k = "null" if v is None else str(v)
-                counts[k] = counts.get(k, 0) + 1
-            rec["counts"][col] = counts
+        rec["counts"] = {col: _value_counts(table.column(col)) for col in w.count_by}
     return rec
+
+
+def _value_counts(column: pa.ChunkedArray) -> dict[str, int]:
+    """How often each value occurs, keyed by its text (``null`` for a missing value); counted
+    by Arrow where it can (a Python loop over a shard's rows was most of a small shard's write)."""
+    counts: dict[str, int] = {}
+    try:
+        vc = pc.value_counts(column)
+        pairs: Any = zip(vc.field("values").to_pylist(), vc.field("counts").to_pylist())
+    except (pa.ArrowNotImplementedError, pa.ArrowTypeError):  # e.g. list columns
+        pairs = ((v, 1) for v in column.to_pylist())
+    for v, n in pairs:
+        k = "null" if v is None else str(v)
+        counts[k] = counts.get(k, 0) + int(n)
+    return counts

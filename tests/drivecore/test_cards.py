@@ -112,3 +112,38 @@ def test_cli_card_and_size_categories(toy: Path, tmp_path: Path) -> None:
         "10K<n<100K",
         "1M<n<10M",
     ]
+
+
+def test_the_card_from_the_writers_counts_equals_one_read_from_the_shards(tmp_path: Path) -> None:
+    """Finalize renders the card from what the merge counted (the shards' answers and grades,
+    the markers' image cameras); rendering it again from the files gives the same text, also
+    when the markers come from a writer that did not list cameras (counted from the files)."""
+    import json
+
+    from drivecore.cards import render_card_from_manifest
+    from drivecore.shards.layout import PARTS_DIR
+    from tests.drivecore.test_shards_fixtures import log_content, make_writer
+
+    out = tmp_path / "ds"
+    write_toy(out, shard_rows=3)  # several shards per split, so the counts are summed
+    written = (out / "README.md").read_text()
+    m = read_manifest(out)
+    assert render_card_from_manifest(out, m) == written
+    stats = dataset_statistics(out, m)
+    assert sum(stats["images_per_camera"].values()) == m["counts"]["images"] > 0
+    assert sum(sum(v.values()) for v in stats["answers"].values()) == m["counts"]["total"]
+
+    # markers without their images' cameras (an older writer): the card counts the files
+    old = tmp_path / "old"
+    w = make_writer(old, shard_rows=3)
+    for i in range(8):
+        images, rows = log_content(i)
+        w.add_log(f"log-{i:03d}", rows, images)
+    markers = sorted((old / PARTS_DIR / "logs").glob("*.json"))
+    assert len(markers) == 8
+    for p in markers:
+        marker = json.loads(p.read_text())
+        marker.pop("image_cameras")
+        p.write_text(json.dumps(marker))
+    w.finalize()
+    assert (old / "README.md").read_text() == written
