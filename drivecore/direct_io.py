@@ -12,8 +12,9 @@ the GIL), so the caller keeps producing bytes while the disk takes the previous 
 
 ``O_DIRECT`` needs the buffer, the file offset and the length aligned to the device's logical
 block (512 B or 4 KiB; :data:`ALIGN` covers both). The writer gathers the bytes into
-page-aligned blocks of :data:`BLOCK` bytes, writes whole blocks, and pads the last one, which
-it then cuts back to the true length with ``ftruncate``. Where the flag is unknown (macOS,
+page-aligned blocks of :data:`BLOCK` bytes and writes whole blocks directly; the last, partial
+block goes through the page cache (so a file smaller than a block is a plain write, and no
+padding has to be cut back). Where the flag is unknown (macOS,
 Windows), refused at open (tmpfs, some overlay and network file systems) or refused by the
 first write, the same file continues as an ordinary buffered one: the bytes on disk are the
 same either way. ``DRIVECORE_DIRECT_IO=0`` in the environment turns the direct path off.
@@ -178,12 +179,15 @@ class DirectFile:
         try:
             self._raise_pending()
             if tail is not None and n:
-                padded = -(-n // ALIGN) * ALIGN if self.direct else n
-                if padded > n:
-                    tail[n:padded] = bytes(padded - n)
-                self._write_all(memoryview(tail)[:padded])
-                if padded != n:
-                    os.ftruncate(self._fd, self._size)
+                if self.direct:
+                    # the last, partial block through the page cache: no padding to a whole
+                    # block and cut back, and a small file costs what a plain write does
+                    # (the direct blocks before it are at other offsets, so the two mix safely)
+                    import fcntl  # POSIX only, as O_DIRECT is
+
+                    fl = fcntl.fcntl(self._fd, fcntl.F_GETFL)
+                    fcntl.fcntl(self._fd, fcntl.F_SETFL, fl & ~_O_DIRECT)
+                self._write_all(memoryview(tail)[:n])
         finally:
             self._give_back(tail)
 
