@@ -149,6 +149,8 @@ class MapIndex:
         # current_lane answers per exact pose: samples of a log query the same 10 Hz poses
         # again and again (lane changes over each 8 s future, lane position, route path)
         self._current: dict[tuple[float, float, float, float], str | None] = {}
+        self._positions: dict[tuple[float, float, float], LanePosition | None] = {}  # frozen values
+        self._successor: dict[tuple[int, tuple[str, ...]], str] = {}
         # the route lanes of the last route asked for (path_ahead asks once per query)
         self._route_lanes: tuple[tuple[tuple[str, ...], tuple[str, ...]], frozenset[str]] | None = None
 
@@ -263,21 +265,67 @@ class MapIndex:
             self._current[key] = got
         return got
 
+    def remember_current_lanes(
+        self, xs: np.ndarray, ys: np.ndarray, yaws: np.ndarray, max_radius_m: float = 3.0
+    ) -> None:
+        """Answer :meth:`current_lane` for many poses in one tree query and remember the answers
+        (each the very one a single query gives: the same candidates and distances, chosen by
+        the same rule), so that later single queries of these poses are lookups. Callers that
+        know the poses they will ask about (a log's sample grid) use it; it changes no result."""
+        if len(self.ids) != len(set(self.ids)):
+            return  # duplicate ids would make the tie-break depend on the candidates' order
+        todo = list(
+            dict.fromkeys(
+                k
+                for k in zip(
+                    np.asarray(xs, np.float64).tolist(),
+                    np.asarray(ys, np.float64).tolist(),
+                    np.asarray(yaws, np.float64).tolist(),
+                    [float(max_radius_m)] * len(xs),
+                )
+                if k not in self._current
+            )
+        )[: max(0, _CURRENT_LANE_MEMO - len(self._current))]
+        if not todo:
+            return
+        pts = shapely.points(np.array([k[:2] for k in todo], np.float64))
+        q_in, q_tree = self._poly_tree.query(pts, predicate="dwithin", distance=max_radius_m)
+        d = shapely.distance(self._polys_arr[q_tree], pts[q_in])
+        order = np.argsort(q_in, kind="stable")
+        q_in, q_tree, d = q_in[order], q_tree[order], d[order]
+        bounds = np.searchsorted(q_in, np.arange(len(todo) + 1))
+        for n, (x, y, yaw, r) in enumerate(todo):
+            a, b = int(bounds[n]), int(bounds[n + 1])
+            self._current[(x, y, yaw, r)] = (
+                self._pick_lane(q_tree[a:b], d[a:b], x, y, yaw, r) if b > a else None
+            )
+
     def _current_lane(self, x: float, y: float, yaw: float, max_radius_m: float) -> str | None:
         p = shapely.Point(x, y)
         idx = self._poly_tree.query(p, predicate="dwithin", distance=max_radius_m)
         if len(idx) == 0:
             return None
         d = shapely.distance(self._polys_arr[idx], p)
+        return self._pick_lane(idx, d, x, y, yaw, max_radius_m)
+
+    def _pick_lane(
+        self, idx: np.ndarray, d: np.ndarray, x: float, y: float, yaw: float, max_radius_m: float
+    ) -> str | None:
+        """The current lane among the lane polygons ``idx`` within ``max_radius_m`` of (x, y),
+        at distances ``d`` (AsyncDriver's growing radius, then the heading error)."""
+        # the first radius with a candidate is the first one reaching the nearest polygon (fmin
+        # skips NaN distances, which are never within any radius; all NaN: no candidate)
+        nearest = float(np.fmin.reduce(d))
         for r in _CURRENT_LANE_RADII:
             if r > max_radius_m + 1e-9:
                 break
-            cand = [int(idx[k]) for k in range(len(idx)) if d[k] <= r]
+            if not nearest <= r:
+                continue
+            cand = idx[d <= r].tolist()  # in the tree's order, as before
             if len(cand) == 1:
                 return self.ids[cand[0]]
-            if cand:
-                best = min(cand, key=lambda i: (*self._heading_error_dist(i, x, y, yaw), self.ids[i]))
-                return self.ids[best]
+            best = min(cand, key=lambda i: (*self._heading_error_dist(i, x, y, yaw), self.ids[i]))
+            return self.ids[best]
         return None
 
     def _heading_error_dist(self, i: int, x: float, y: float, yaw: float) -> tuple[float, float]:
@@ -295,7 +343,18 @@ class MapIndex:
         return self._heading_error_dist(i, x, y, yaw)[0]
 
     def lane_position(self, x: float, y: float, yaw: float) -> LanePosition | None:
-        """Current lane plus index, count, lateral offset (left positive), heading error."""
+        """Current lane plus index, count, lateral offset (left positive), heading error
+        (remembered per exact pose, like :meth:`current_lane`: a sample's description and its
+        ego state ask for the same pose)."""
+        key = (float(x), float(y), float(yaw))
+        if key in self._positions:
+            return self._positions[key]
+        got = self._lane_position(x, y, yaw)
+        if len(self._positions) < _CURRENT_LANE_MEMO:
+            self._positions[key] = got
+        return got
+
+    def _lane_position(self, x: float, y: float, yaw: float) -> LanePosition | None:
         lid = self.current_lane(x, y, yaw)
         if lid is None:
             return None
@@ -426,7 +485,7 @@ class MapIndex:
         seen: set[str] = set()
         i = self.index_of[lid]
         d = self.dense(i)
-        s0, _, _, _ = project_to_polyline(d.center, np.array([x, y]))
+        s0, _, _, _ = project_to_polyline(d.center, np.array([x, y]), d.s)
         p0 = np.array([np.interp(s0, d.s, d.center[:, 0]), np.interp(s0, d.s, d.center[:, 1])])
         chunks.append(np.concatenate([p0[None], d.center[d.s > s0 + 1e-6]]))
         ids.append(self.ids[i])
@@ -462,6 +521,14 @@ class MapIndex:
     def _pick_successor(self, i: int, succ: list[str], on_route: set[str]) -> str:
         routed = [s for s in succ if s in on_route]
         pool = routed or succ
+        key = (i, tuple(pool))  # the choice depends on the lanes' geometry only: remembered
+        got = self._successor.get(key)
+        if got is None:
+            got = self._least_turn(i, pool)
+            self._successor[key] = got
+        return got
+
+    def _least_turn(self, i: int, pool: list[str]) -> str:
         c = self.lanes[i].centerline
         h0 = float(np.arctan2(c[-1, 1] - c[-2, 1], c[-1, 0] - c[-2, 0]))
 

@@ -21,13 +21,13 @@ import numpy as np
 from drivecore.behavior import (
     control_signals,
     ego_state_now,
-    ego_window,
     format_waypoints,
     future_waypoints,
     gt_instructions,
     history_waypoints,
     meta_actions,
     route_instructions,
+    window_view,
 )
 from drivecore.behavior.common import centre_of
 from drivecore.mapquery import map_index
@@ -114,6 +114,8 @@ class Description:
             raise ValueError("instruction_source must be 'gt' or 'route'")
         self.source, self.t_ns, self.instruction_source = source, int(t_ns), instruction_source
         self.has_map = not source.map.is_empty
+        # the sample's 2 s / 8 s ego window first: every window read below is then a slice of it
+        window_view(source, t_ns, 2.0, 8.0)
         self.fut, self.fut_valid = future_waypoints(source, t_ns)
         self.hist, self.hist_valid = history_waypoints(source, t_ns)
         self.future_complete = bool(self.fut_valid.all())
@@ -126,7 +128,7 @@ class Description:
         if not self.future_complete:
             # meta-actions, the gt instruction and a derived turn indicator read the future
             self.incomplete.update(("future", "meta_speed", "meta_direction", "meta_lane_change"))
-            if self.ins.source == "gt":
+            if self.instruction_source_used == "gt":
                 self.incomplete.add("instruction")
             if self.ctrl.turn_indicator_source != "measured":
                 self.incomplete.add("controls")
@@ -159,8 +161,8 @@ class Description:
     @cached_property
     def _now(self) -> Any:
         """The one-step ego window at ``t_ns`` (what ``ego_state_now`` reads), shared by
-        :attr:`motion` and :attr:`lane`."""
-        return ego_window(self.source, self.t_ns, 0.0, 0.0)
+        :attr:`motion` and :attr:`lane` (a read-only view: the same values)."""
+        return window_view(self.source, self.t_ns, 0.0, 0.0)
 
     @property
     def speed_mps(self) -> float:
@@ -168,6 +170,16 @@ class Description:
         :attr:`motion` (the same computation as ``ego_state_now``'s), so a speed answer does not
         pay for the lane, path and lead-vehicle queries of the full ego state."""
         return round(float(self.motion[0]), 4)
+
+    @cached_property
+    def _lane_id(self) -> str | None:
+        """The current lane's id (what :attr:`lane` is None without), without the rest of the
+        lane position: whether a sample has a lane position is asked for every sample."""
+        if not self.has_map:
+            return None
+        w = self._now
+        cx, cy = centre_of(self.source, w.pose.x, w.pose.y, w.pose.yaw)
+        return map_index(self.source.map).current_lane(cx, cy, w.pose.yaw)
 
     @cached_property
     def lane(self) -> Any:
@@ -197,7 +209,7 @@ class Description:
         if key == "future":
             return self.future_complete
         if key == "lane_position":
-            return self.lane is not None
+            return self._lane_id is not None  # lane_position is None exactly when current_lane is
         if key == "ahead":
             return self.has_map
         return True
@@ -302,7 +314,9 @@ class Description:
 
     @property
     def instruction_source_used(self) -> str:
-        return str(self.ins.source)
+        """``self.ins.source`` without computing the instructions: ``gt_instructions`` always
+        says ``gt`` and ``route_instructions`` always ``route``."""
+        return "gt" if self.instruction_source == "gt" or not self.has_map else "route"
 
 
 def describe(source: LogLike, t_ns: int, instruction_source: str = "gt") -> Description:

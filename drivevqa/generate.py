@@ -12,7 +12,6 @@ Generation runs in three phases so that any number of workers gives the same byt
 
 from __future__ import annotations
 
-import json
 from collections import Counter, defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -20,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from drivecore.behavior.meta_actions import prefetch_lanes
 from drivecore.errors import DriveCoreError
 from drivecore.hashing import rng_for, sha256_hex, stable_id
 from drivecore.samples import SampleConfig, sample_times
@@ -162,8 +162,14 @@ def log_candidates(reader: Any, cfg: DriveVQAConfig, templates: TemplateSet | No
     # each camera's image nearest to every sample time, in one search per camera
     t_arr = np.asarray(times, np.int64)
     nearest = {c: _nearest_many(ct, t_arr) for c, ct in cam_times.items()}
+    # the current lanes the descriptions will ask for, in one batch (no result changes)
+    prefetch_lanes(reader, times)
     rows: list[dict[str, Any]] = []
-    seen: set[str] = set()
+    seen: set[tuple[str, str, tuple[str, ...]]] = set()
+    log_id = reader.log_id
+    n_map_templates = sum(1 for tpl in ts.templates if tpl.map_required)
+    # the fields any template needs, in first-use order: asked once per sample, not per template
+    needed = list(dict.fromkeys(n for tpl in ts.templates for n in tpl.needs))
     for k, t in enumerate(times):
         # images first: a sample without its images is never described (cheap, and the skip
         # counts below then only count samples that exist)
@@ -174,10 +180,13 @@ def log_candidates(reader: Any, cfg: DriveVQAConfig, templates: TemplateSet | No
         if not have:
             counts["samples_text_only"] += 1
         d = describe(reader, t, cfg.instruction_source)
-        usable = [tpl for tpl in ts.templates if _supported(tpl, d)]
-        counts["map_templates_skipped"] += sum(
-            1 for tpl in ts.templates if tpl.map_required and not d.has_map
-        )
+        avail = {n: d.available(n) for n in needed}
+        usable = [
+            tpl
+            for tpl in ts.templates
+            if (d.has_map or not tpl.map_required) and all(avail[n] for n in tpl.needs)
+        ]  # = [tpl for tpl in ts.templates if _supported(tpl, d)]
+        counts["map_templates_skipped"] += 0 if d.has_map else n_map_templates
         if d.incomplete:
             counts["samples_padded"] += 1
             counts["incomplete_templates_skipped"] += sum(
@@ -186,7 +195,7 @@ def log_candidates(reader: Any, cfg: DriveVQAConfig, templates: TemplateSet | No
         if not usable:
             counts["samples_without_tasks"] += 1
             continue
-        key = f"{reader.log_id}|{t}"
+        key = f"{log_id}|{t}"
         rng = rng_for(cfg.seed, key, "tasks")
         # one template per task, then a random permutation over tasks (pairwise permutation)
         by_task: dict[str, list[Template]] = defaultdict(list)
@@ -196,25 +205,27 @@ def log_candidates(reader: Any, cfg: DriveVQAConfig, templates: TemplateSet | No
         order = rng.permutation(len(tasks))
         chosen = [tasks[i] for i in order[: cfg.tasks_per_sample]]
         tags = _tags_near(reader, t)
+        # the fields read the description only: the same for every task of the sample (the
+        # context once, the others as the templates first ask for them)
+        fields = _Fields(d.text)
+        fields["context"] = render(ts.context, _Fields(d.text))
         for task in chosen:
             options = by_task[task]
             tpl = options[int(rng.integers(len(options)))]
             qi = int(rng.integers(len(tpl.questions)))
-            fields = _Fields(d.text)
-            fields["context"] = render(ts.context, fields)
             question = render(tpl.questions[qi], fields)
             answer = render(tpl.answer, fields)
-            dedup_key = sha256_hex(
-                json.dumps([tpl.id, answer, [fields.get(n, "") for n in ("context", *tpl.needs)]])
-            )
+            # the near-duplicate key: the template, its answer and the fields it was made from
+            # (all strings; the key itself, where a hash of its JSON only named it)
+            dedup_key = (tpl.id, answer, tuple(fields.get(n, "") for n in ("context", *tpl.needs)))
             if cfg.dedup and dedup_key in seen:
                 counts["near_duplicates_removed"] += 1
                 continue
             seen.add(dedup_key)
             rows.append(
                 {
-                    "sample_id": stable_id(reader.log_id, str(t), tpl.id, length=20),
-                    "log_id": reader.log_id,
+                    "sample_id": stable_id(log_id, str(t), tpl.id, length=20),
+                    "log_id": log_id,
                     "t_ns": int(t),
                     "template_id": tpl.id,
                     "pair_type": tpl.pair,
@@ -228,7 +239,7 @@ def log_candidates(reader: Any, cfg: DriveVQAConfig, templates: TemplateSet | No
                     "cameras": [c for c, _ in images],
                     "image_refs": [[c, int(it)] for c, it in images],
                     "complexity_grade": None,
-                    "_order": sha256_hex(f"{cfg.seed}|{reader.log_id}|{t}|{tpl.id}"),
+                    "_order": sha256_hex(f"{cfg.seed}|{log_id}|{t}|{tpl.id}"),
                 }
             )
     if len(rows) > cfg.max_samples_per_log:
@@ -269,7 +280,7 @@ def _nearest_many(times: np.ndarray, query: np.ndarray) -> list[int | None]:
     right = times[np.clip(i, 0, len(times) - 1)]
     # left exists when i > 0; right when i < n; on a tie the earlier (left) one wins
     take_right = (i == 0) | ((i < len(times)) & (np.abs(right - query) < np.abs(left - query)))
-    return [int(v) for v in np.where(take_right, right, left).tolist()]
+    return np.where(take_right, right, left).tolist()  # type: ignore[no-any-return]
 
 
 def _structured_answer(tpl: Template, d: Description) -> dict[str, Any]:

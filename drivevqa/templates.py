@@ -112,13 +112,33 @@ def _parse(p: Path, text: str) -> TemplateSet:
     )
 
 
+_PARTS: dict[str, tuple[str, ...]] = {}
+
+
+def _parts(text: str) -> tuple[str, ...]:
+    """``text`` split at its placeholders: literal, name, literal, ..., literal (the matches
+    ``_FIELD.sub`` replaces, left to right); cached per text (a template set has a few dozen)."""
+    got = _PARTS.get(text)
+    if got is None:
+        got = tuple(_FIELD.split(text))
+        if len(_PARTS) < 4096:
+            _PARTS[text] = got
+    return got
+
+
 def render(text: str, fields: dict[str, str]) -> str:
     """Fill ``{name}`` placeholders; a missing field is a bug in the template set."""
-
-    def sub(m: re.Match[str]) -> str:
-        key = m.group(1)
-        if key not in fields:
-            raise KeyError(f"template field {key!r} has no value")
-        return fields[key]
-
-    return _FIELD.sub(sub, text)
+    parts = _parts(text)
+    if len(parts) == 1:
+        return text
+    out = [parts[0]]
+    for k in range(1, len(parts), 2):
+        key = parts[k]
+        try:
+            out.append(fields[key])
+        except KeyError:
+            if key in fields:
+                raise  # the field exists but computing it failed: that error, as it was
+            raise KeyError(f"template field {key!r} has no value") from None
+        out.append(parts[k + 1])
+    return "".join(out)

@@ -4,7 +4,7 @@ Used by DriveVQA (answers), ReasoningVQA (verification) and CAI-Gate (complexity
 live in drivecore because the products may not import each other.
 """
 
-from drivecore.behavior.common import EgoWindow, ego_window, project_points
+from drivecore.behavior.common import EgoWindow, ego_window, project_points, window_view
 from drivecore.behavior.controls import ControlSignals, control_signals, derived_steering
 from drivecore.behavior.instructions import (
     Instructions,
@@ -23,6 +23,7 @@ from drivecore.behavior.meta_actions import (
     MetaActionConfig,
     MetaActions,
     meta_actions,
+    prefetch_lanes,
 )
 from drivecore.behavior.state import EgoStateNow, LeadVehicle, ego_path, ego_state_now, lead_vehicle
 from drivecore.behavior.waypoints import (
@@ -59,7 +60,9 @@ __all__ = [
     "meta_actions",
     "parse_instructions",
     "parse_waypoints",
+    "prefetch_lanes",
     "project_points",
     "route_instructions",
     "route_poses",
+    "window_view",
 ]

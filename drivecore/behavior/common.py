@@ -45,6 +45,7 @@ class _EgoGrids:
 
 _GRIDS: weakref.WeakKeyDictionary[EgoTrack, _EgoGrids] = weakref.WeakKeyDictionary()
 _MAX_GRIDS = 8  # phases kept per track
+_STATE_FIELDS = tuple(f.name for f in fields(EgoStates))
 _MAX_PHASES_SEEN = 256
 
 
@@ -92,9 +93,9 @@ def _grid_states(ego: EgoTrack, t_ns: int, n_past: int, n_fut: int) -> EgoStates
         return _direct(ego, t, n_past, n_fut)
     # copies: a window is the caller's to keep (and modify) without touching the cache
     kw: dict[str, Any] = {}
-    for f in fields(EgoStates):
-        v = getattr(full, f.name)
-        kw[f.name] = None if v is None else v[i0:i1].copy()
+    for f in _STATE_FIELDS:
+        v = getattr(full, f)
+        kw[f] = None if v is None else v[i0:i1].copy()
     return EgoStates(**kw)
 
 
@@ -108,6 +109,82 @@ def ego_window(source: LogLike, t_ns: int, past_s: float = 2.0, future_s: float 
         raise ValueError(f"log {source.meta.log_id}: no ego state at t_ns={t_ns}")
     pose = SE2(float(st.x_m[n_past]), float(st.y_m[n_past]), float(st.yaw_rad[n_past]))
     return EgoWindow(int(t_ns), st, n_past, pose, pose.apply_inverse(st.xy), pose.yaw_inverse(st.yaw_rad))
+
+
+# the longest window any behaviour function reads (2 s past, 8 s future)
+_SHARED_PAST, _SHARED_FUT = 2 * RATE_HZ, 8 * RATE_HZ
+# per track: t_ns -> {(n_past, n_future): window}, for the last few sample times; like the
+# grids, this treats a track as immutable once read
+_SHARED: weakref.WeakKeyDictionary[EgoTrack, dict[int, dict[tuple[int, int], EgoWindow]]] = (
+    weakref.WeakKeyDictionary()
+)
+_MAX_SHARED = 4  # sample times kept per track
+
+
+def _freeze(w: EgoWindow) -> None:
+    """Make a window's arrays read-only (in place: its own arrays), once it is shared."""
+    if w.local_xy.flags.writeable:
+        for f in _STATE_FIELDS:
+            v = getattr(w.states, f)
+            if v is not None:
+                v.flags.writeable = False
+        w.local_xy.flags.writeable = False
+        w.local_yaw.flags.writeable = False
+
+
+def window_view(source: LogLike, t_ns: int, past_s: float = 2.0, future_s: float = 8.0) -> EgoWindow:
+    """:func:`ego_window`'s window with the same values, shared: read it, never modify it.
+
+    The behaviour functions of one sample time ask for up to seven windows (the waypoints, the
+    meta-actions, the controls, the instructions and the ego state each read their own). The
+    first window of a time is computed as asked; a later one it contains is a read-only slice of
+    it, and one it does not contain a slice of the 2 s / 8 s window (the longest any of them
+    reads), computed once. Every value of a window is elementwise in its step (the interpolation
+    at that time, its pose in the frame of the current step), so a slice holds bit for bit what
+    a window of the slice's own size holds. A caller asking one window per time pays what it did.
+    Windows reaching further than 2 s / 8 s are computed directly."""
+    n_past = int(round(past_s * RATE_HZ))
+    n_fut = int(round(future_s * RATE_HZ))
+    if not (0 <= n_past <= _SHARED_PAST and 0 <= n_fut <= _SHARED_FUT):
+        return ego_window(source, t_ns, past_s, future_s)
+    t = int(t_ns)
+    ego = source.ego
+    memo = _SHARED.get(ego)
+    if memo is None:
+        memo = {}
+        _SHARED[ego] = memo
+    per_t = memo.get(t)
+    if per_t is None:
+        w = ego_window(source, t, past_s, future_s)
+        if len(memo) >= _MAX_SHARED:
+            memo.clear()  # the windows of older sample times
+        memo[t] = {(n_past, n_fut): w}
+        # read-only from the start: a caller that wrote into it would change what later
+        # windows of this time (its slices) hold; now it gets an error instead
+        _freeze(w)
+        return w
+    got = per_t.get((n_past, n_fut))
+    if got is not None:
+        _freeze(got)
+        return got
+    src = None
+    for (pst, fut), w in per_t.items():
+        if pst >= n_past and fut >= n_fut:
+            src = w
+            break
+    if src is None:
+        src = ego_window(source, t, _SHARED_PAST / RATE_HZ, _SHARED_FUT / RATE_HZ)
+        per_t[(_SHARED_PAST, _SHARED_FUT)] = src
+    _freeze(src)
+    a, b = src.cur - n_past, src.cur + n_fut + 1
+    fs = src.states
+    kw: dict[str, Any] = {}
+    for f in _STATE_FIELDS:
+        v = getattr(fs, f)
+        kw[f] = None if v is None else v[a:b]
+    got = EgoWindow(t, EgoStates(**kw), n_past, src.pose, src.local_xy[a:b], src.local_yaw[a:b])
+    per_t[(n_past, n_fut)] = got
+    return got
 
 
 def centre_of(source: LogLike, x: float, y: float, yaw: float) -> tuple[float, float]:

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivecore.behavior.common import RATE_HZ, ego_window
+from drivecore.behavior.common import RATE_HZ, window_view
 from drivecore.behavior.meta_actions import MetaActionConfig, meta_actions
 from drivecore.samples import LogLike
 from drivecore.schema import TurnIndicator
@@ -69,7 +69,7 @@ def control_signals(
     indicator_turn_rad: float = 0.5,
 ) -> ControlSignals:
     """Control signals of the ego at ``t_ns`` (see the module docstring for the derivations)."""
-    w = ego_window(source, t_ns, 1.0, 8.0)
+    w = window_view(source, t_ns, 1.0, 8.0)
     st, c = w.states, w.cur
     ego = source.ego
     half = max(1, int(round(half_window_s * RATE_HZ)))

@@ -19,12 +19,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivecore.behavior.common import centre_of, ego_window
+from drivecore.behavior.common import centre_of, window_view
 from drivecore.geometry import headings, resample_polyline
 from drivecore.mapquery import map_index
 from drivecore.samples import LogLike
 
 COMMANDS = ("straight", "left", "right", "stop")
+_CODES = COMMANDS  # a step's command by its code in ``_segments``
 _TEXT = {"straight": "Go straight", "left": "Turn left", "right": "Turn right"}
 _PARSE = re.compile(r"(Go straight|Turn left|Turn right) for (\d+(?:\.\d+)?)\s*m", re.IGNORECASE)
 KEEP_GOING = "Keep going."
@@ -56,27 +57,45 @@ def instruction_segments(
 ) -> list[InstructionSegment]:
     """Segments from (N, 3) poses (x, y, heading relative to the current ego; ego frame). The
     first step is measured from the origin (the ego)."""
+    return _segments(poses, heading_rad, stop_step_m, drop_stop, min_path_m)[0]
+
+
+def _segments(
+    poses: np.ndarray, heading_rad: float, stop_step_m: float, drop_stop: bool, min_path_m: float
+) -> tuple[list[InstructionSegment], float]:
+    """:func:`instruction_segments` and the path length (m) from the origin through the poses."""
     p = np.asarray(poses, np.float64).reshape(-1, 3)
     if not len(p):
-        return []
+        return [], 0.0
     xy = np.concatenate([[[0.0, 0.0]], p[:, :2]])
     ds = np.hypot(*np.diff(xy, axis=0).T)
-    if drop_stop and float(ds.sum()) < min_path_m:
-        return [InstructionSegment("stop", 0.0)]
-    cmds = np.where(
-        p[:, 2] > heading_rad,
-        "left",
-        np.where(p[:, 2] < -heading_rad, "right", np.where(ds > stop_step_m, "straight", "stop")),
-    )
-    segs: list[list[object]] = []
-    for c, d in zip(cmds.tolist(), ds.tolist()):
-        if drop_stop and c == "stop":
-            continue
-        if segs and segs[-1][0] == c:
-            segs[-1][1] = float(segs[-1][1]) + d  # type: ignore[arg-type]
-        else:
-            segs.append([c, d])
-    return [InstructionSegment(str(c), round(float(d), 2)) for c, d in segs]  # type: ignore[arg-type]
+    length = float(ds.sum())
+    if drop_stop and length < min_path_m:
+        return [InstructionSegment("stop", 0.0)], length
+    # each step's command (the elementwise comparisons of the plain form), then the runs of one
+    # command; stop steps are dropped first so their neighbours merge
+    h = p[:, 2]
+    code = np.where(h > heading_rad, 1, np.where(h < -heading_rad, 2, np.where(ds > stop_step_m, 0, 3)))
+    if drop_stop:
+        keep = code != 3
+        code, ds = code[keep], ds[keep]
+    if not len(code):
+        return [], length
+    cuts = [0, *(np.flatnonzero(code[1:] != code[:-1]) + 1).tolist(), len(code)]
+    out = []
+    for a, b in zip(cuts[:-1], cuts[1:]):
+        # a run's distance summed step by step, left to right (accumulate is sequential)
+        d = float(np.add.accumulate(ds[a:b])[-1]) if b - a > 1 else float(ds[a])
+        out.append(InstructionSegment(_CODES[int(code[a])], round(d, 2)))
+    return out, length
+
+
+def _from_poses(source_name: str, poses: np.ndarray, kw: dict[str, float]) -> Instructions:
+    """The instructions of (N, 3) ego-frame poses; the path length is the segments' own sum of
+    steps (the same number :func:`instruction_segments` compares with ``min_path_m``)."""
+    opts = {"heading_rad": 0.5, "stop_step_m": 0.1, "drop_stop": True, "min_path_m": 0.5, **kw}
+    segs, length = _segments(poses, **opts)  # type: ignore[arg-type]
+    return Instructions(source_name, tuple(segs), format_instructions(segs), length)
 
 
 def format_instructions(segments: list[InstructionSegment] | tuple[InstructionSegment, ...]) -> str:
@@ -99,13 +118,11 @@ def parse_instructions(text: str) -> list[tuple[str, float]]:
 
 def gt_instructions(source: LogLike, t_ns: int, future_s: float = 8.0, **kw: float) -> Instructions:
     """Instructions from the logged future (10 Hz poses up to ``future_s``; privileged)."""
-    w = ego_window(source, t_ns, 0.0, future_s)
+    w = window_view(source, t_ns, 0.0, future_s)
     sl = w.future()
     ok = w.states.valid[sl]
     poses = np.concatenate([w.local_xy[sl], w.local_yaw[sl, None]], -1)[ok]
-    segs = instruction_segments(poses, **kw)  # type: ignore[arg-type]
-    length = float(np.hypot(*np.diff(np.concatenate([[[0.0, 0.0]], poses[:, :2]]), axis=0).T).sum())
-    return Instructions("gt", tuple(segs), format_instructions(segs), length)
+    return _from_poses("gt", poses, kw)
 
 
 def route_poses(
@@ -113,7 +130,7 @@ def route_poses(
 ) -> np.ndarray:
     """The route path ahead as (N, 3) ego-frame poses (x, y, relative heading) every
     ``spacing_m``, from the ego centre's projection on its lane; (0, 3) when off the map."""
-    w = ego_window(source, t_ns, 0.0, 0.0)
+    w = window_view(source, t_ns, 0.0, 0.0)
     cx, cy = centre_of(source, w.pose.x, w.pose.y, w.pose.yaw)
     index = map_index(source.map)
     lane = index.current_lane(cx, cy, w.pose.yaw)
@@ -135,6 +152,4 @@ def route_instructions(source: LogLike, t_ns: int, max_length_m: float = 120.0, 
     poses = route_poses(source, t_ns, max_length_m)
     if not len(poses):
         return Instructions("route", (), KEEP_GOING, 0.0)
-    segs = instruction_segments(poses, **kw)  # type: ignore[arg-type]
-    length = float(np.hypot(*np.diff(np.concatenate([[[0.0, 0.0]], poses[:, :2]]), axis=0).T).sum())
-    return Instructions("route", tuple(segs), format_instructions(segs), length)
+    return _from_poses("route", poses, kw)

@@ -16,13 +16,14 @@ Bands (all configurable in :class:`MetaActionConfig`):
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from drivecore.behavior.common import RATE_HZ, EgoWindow, centre_of, ego_window
+from drivecore.behavior.common import DT_NS, RATE_HZ, EgoWindow, centre_of, window_view
 from drivecore.mapquery import DEFAULT_LANE_WIDTH_M, LANE_CHANGE_LEFT, detect_lane_changes, map_index
-from drivecore.samples import LogLike
+from drivecore.samples import LogLike, ego_states_at
 
 SPEED_ACTIONS = ("stop", "slow", "keep", "accelerate")
 DIRECTIONS = ("straight", "left_turn", "right_turn", "u_turn")
@@ -77,7 +78,7 @@ def meta_actions(source: LogLike, t_ns: int, cfg: MetaActionConfig | None = None
     """Meta-actions of the ego from ``t_ns`` on (horizons are truncated at the end of the log)."""
     cfg = cfg or MetaActionConfig()
     horizon = max(cfg.speed_horizon_s, cfg.direction_horizon_s, cfg.lane_change_horizon_s)
-    w = ego_window(source, t_ns, 0.0, horizon)
+    w = window_view(source, t_ns, 0.0, horizon)
     st, c = w.states, w.cur
     valid = st.valid
     last = int(np.flatnonzero(valid)[-1])
@@ -120,6 +121,29 @@ def meta_actions(source: LogLike, t_ns: int, cfg: MetaActionConfig | None = None
     stopped = np.flatnonzero(vv < cfg.stop_speed_mps)
     stop_and_go = bool(len(stopped) and np.any(vv[stopped[0] :] > cfg.go_speed_mps))
     return MetaActions(speed, direction, lane_change, stop_and_go, dpsi, v_now, v_end, lc_source)
+
+
+def prefetch_lanes(source: LogLike, times_ns: Sequence[int], cfg: MetaActionConfig | None = None) -> None:
+    """Look up, in one batch, the current lanes that :func:`meta_actions` at ``times_ns`` (and the
+    lane position, route and ego state queries at those times) will ask the map index for: the
+    ego box centre every 0.5 s over the lane-change horizon. The answers are remembered by the
+    map index per exact pose, so the per-sample queries find them; no result changes (a pose
+    asked for that is not among these is answered by its own query, as before)."""
+    if source.map.is_empty or not len(times_ns):
+        return
+    cfg = cfg or MetaActionConfig()
+    step = int(0.5 * RATE_HZ) * DT_NS
+    n = int(round(cfg.lane_change_horizon_s * RATE_HZ)) // int(0.5 * RATE_HZ)
+    offs = np.arange(n + 1, dtype=np.int64) * step
+    q = np.unique(np.asarray(times_ns, np.int64)[:, None] + offs[None, :])
+    # the grid windows hold these very values (the interpolation is elementwise in time)
+    st = ego_states_at(source.ego, q)
+    ok = np.flatnonzero(st.valid)
+    xs, ys, yaws = st.x_m[ok], st.y_m[ok], st.yaw_rad[ok]
+    c = [centre_of(source, xs[j], ys[j], yaws[j]) for j in range(len(ok))]
+    if c:
+        cxy = np.array(c, np.float64)
+        map_index(source.map).remember_current_lanes(cxy[:, 0], cxy[:, 1], yaws)
 
 
 def _lane_change(source: LogLike, w: EgoWindow, c: int, k: int, cfg: MetaActionConfig) -> tuple[str, str]:

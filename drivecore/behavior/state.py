@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivecore.behavior.common import centre_of, ego_window, project_points
+from drivecore.behavior.common import centre_of, project_points, window_view
 from drivecore.mapquery import LanePosition, PathAhead, map_index
 from drivecore.samples import LogLike, agent_states_at
 from drivecore.schema import AgentType
@@ -48,7 +48,7 @@ class EgoStateNow:
 def ego_path(source: LogLike, t_ns: int, max_length_m: float = 120.0) -> tuple[PathAhead | None, np.ndarray]:
     """The path ahead from the ego centre along the route (or the straightest successors), and
     the straight-ahead fallback polyline (world frame) used when the map does not cover the ego."""
-    w = ego_window(source, t_ns, 0.0, 0.0)
+    w = window_view(source, t_ns, 0.0, 0.0)
     cx, cy = centre_of(source, w.pose.x, w.pose.y, w.pose.yaw)
     path = map_index(source.map).path_ahead(cx, cy, w.pose.yaw, source.route, max_length_m)
     s = np.linspace(0.0, max_length_m, int(max_length_m) + 1)
@@ -64,7 +64,7 @@ def lead_vehicle(
     ag = source.agents
     if len(ag) == 0 or len(path_xy) < 2:
         return None
-    idx = np.flatnonzero(np.isin(ag.types.astype(int), [int(t) for t in LEAD_TYPES]))
+    idx = _lead_rows(ag.types)
     if len(idx) == 0:
         return None
     st = agent_states_at(ag, np.array([int(t_ns)]), idx)
@@ -91,10 +91,20 @@ def lead_vehicle(
     return LeadVehicle(aid, d, gap, v_along, AgentType(int(ag.types[a])), float(ag.length_m[a]))
 
 
+def _lead_rows(types: np.ndarray) -> np.ndarray:
+    """Rows whose agent type is one of ``LEAD_TYPES``: ``np.flatnonzero(np.isin(types, LEAD_TYPES))``
+    by four comparisons (``np.isin`` costs far more on a few dozen agents)."""
+    t = np.asarray(types).astype(int)
+    lead = t == int(LEAD_TYPES[0])
+    for k in LEAD_TYPES[1:]:
+        lead |= t == int(k)
+    return np.flatnonzero(lead)
+
+
 def ego_state_now(source: LogLike, t_ns: int, horizon_m: float = 120.0) -> EgoStateNow:
     """Describe the ego at ``t_ns``: speed, acceleration, yaw rate, lane position, distances to
     the next intersection / stop line / crosswalk along the path, and the lead vehicle."""
-    w = ego_window(source, t_ns, 0.0, 0.0)
+    w = window_view(source, t_ns, 0.0, 0.0)
     st, c = w.states, w.cur
     cx, cy = centre_of(source, w.pose.x, w.pose.y, w.pose.yaw)
     index = map_index(source.map)

@@ -10,7 +10,7 @@ import re
 
 import numpy as np
 
-from drivecore.behavior.common import RATE_HZ, ego_window
+from drivecore.behavior.common import RATE_HZ, window_view
 from drivecore.samples import LogLike
 
 _BLOCK = re.compile(r"\[\s*PT\s*((?:,\s*\([^()]*\)\s*)*)\]")
@@ -40,10 +40,10 @@ def _waypoints(
     step = int(round(step_s * RATE_HZ))
     n = int(round(horizon_s / step_s))
     if future:
-        w = ego_window(source, t_ns, 0.0, horizon_s)
+        w = window_view(source, t_ns, 0.0, horizon_s)
         ks = w.cur + step * np.arange(1, n + 1)
     else:
-        w = ego_window(source, t_ns, horizon_s, 0.0)
+        w = window_view(source, t_ns, horizon_s, 0.0)
         ks = w.cur - step * np.arange(n, 0, -1)
     valid = w.states.valid[ks]
     return w.local_xy[ks] * valid[:, None], valid
@@ -59,9 +59,13 @@ def format_waypoints(points: np.ndarray) -> str:
     pts = np.asarray(points, np.float64).reshape(-1, 2)
     if not len(pts):
         return "[PT]"
-    # Python floats (``tolist``): formatting numpy scalars one by one costs several times more
-    v = [_signed(x) for x in pts.ravel().tolist()]
-    return "[PT, " + ", ".join(f"({v[i]}, {v[i + 1]})" for i in range(0, len(v), 2)) + "]"
+    # Python floats (``tolist``): formatting numpy scalars one by one costs several times more;
+    # each pair in one format (``_signed`` of both, inline)
+    return (
+        "[PT, "
+        + ", ".join(f"({round(x, 2) + 0.0:+.2f}, {round(y, 2) + 0.0:+.2f})" for x, y in pts.tolist())
+        + "]"
+    )
 
 
 def parse_waypoints(text: str) -> np.ndarray:

@@ -41,11 +41,14 @@ def headings(xy: np.ndarray) -> np.ndarray:
     return np.concatenate([h, h[-1:]])
 
 
-def project_to_polyline(xy: np.ndarray, point: np.ndarray) -> tuple[float, float, float, int]:
+def project_to_polyline(
+    xy: np.ndarray, point: np.ndarray, s_xy: np.ndarray | None = None
+) -> tuple[float, float, float, int]:
     """Project a point onto a polyline.
 
     Returns ``(s, lateral, distance, segment)``: arc length of the foot point, signed lateral
     offset (left of the direction of travel positive), unsigned distance, and segment index.
+    ``s_xy`` may hold ``arc_length(xy)`` when the caller has it already (the same numbers).
     """
     xy = np.asarray(xy, dtype=np.float64)[:, :2]
     p = np.asarray(point, dtype=np.float64)[:2]
@@ -56,7 +59,7 @@ def project_to_polyline(xy: np.ndarray, point: np.ndarray) -> tuple[float, float
     foot = a + u[:, None] * ab
     d = np.hypot(*(p - foot).T)
     i = int(np.argmin(d))
-    s = arc_length(xy)[i] + u[i] * np.sqrt(L2[i])
+    s = (arc_length(xy) if s_xy is None else s_xy)[i] + u[i] * np.sqrt(L2[i])
     cross = ab[i, 0] * (p[1] - a[i, 1]) - ab[i, 1] * (p[0] - a[i, 0])
     lat = float(np.sign(cross) * d[i]) if d[i] > 0 else 0.0
     return float(s), lat, float(d[i]), i
