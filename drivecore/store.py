@@ -708,8 +708,17 @@ class LogReader:
         ]
 
     def image_times(self, camera: str) -> np.ndarray:
-        """Sorted timestamps of one camera's images."""
-        return np.asarray(sorted(t for (c, t) in self.image_rows if c == camera), np.int64)
+        """Sorted timestamps of one camera's images (a copy: the caller may keep and change it)."""
+        got = self._image_times_by_camera.get(camera)
+        return np.zeros(0, np.int64) if got is None else got.copy()
+
+    @functools.cached_property
+    def _image_times_by_camera(self) -> dict[str, np.ndarray]:
+        # grouped in one pass over the index (each camera's own scan read every row again)
+        by: dict[str, list[int]] = {}
+        for c, t in self.image_rows:
+            by.setdefault(c, []).append(t)
+        return {c: np.sort(np.asarray(ts, np.int64)) for c, ts in by.items()}
 
     def image_bytes(self, camera: str, t_ns: int) -> bytes:
         """The encoded bytes of one image, read by offset (nothing else is loaded)."""
