@@ -135,16 +135,13 @@ def _contiguous(spans: Sequence[tuple[Any, int, int] | None], n: int) -> pa.Buff
     return pa.py_buffer(base)[start:end]
 
 
-def _write_part(path: Path, data: pa.Buffer, durable: bool = False) -> None:
-    """Temp file + rename. Row parts skip the fsync: they only need to survive a killed process
-    (a machine crash can at worst truncate one, which the merge detects by size). Image parts
-    become dataset files by hard link, so they are fsynced (``durable``)."""
+def _write_rows_part(path: Path, data: pa.Buffer) -> None:
+    """A log's rows part: temp file + rename, no fsync. It only needs to survive a killed
+    process (a machine crash can at worst truncate one, which the merge detects by size); the
+    image parts, which become dataset files by hard link, are durable (:func:`_write_parquet`)."""
     tmp = path.with_name(f".tmp-{path.name}.{os.getpid()}")
     with open(tmp, "wb") as f:
         f.write(memoryview(data))
-        if durable:
-            f.flush()
-            os.fsync(f.fileno())
     os.replace(tmp, path)
 
 
@@ -748,7 +745,7 @@ class DatasetWriter:
         )
         key = self._key(log_id)
         rows_data = _table_bytes(table, **_PART_KW)
-        _write_part(self._logs_dir / f"{key}.rows.parquet", rows_data)
+        _write_rows_part(self._logs_dir / f"{key}.rows.parquet", rows_data)
         files = {"rows": {"bytes": rows_data.size}}
         if ims:
             # Written once, already in its final form: the merge links it into images/ (no copy).
@@ -1068,9 +1065,9 @@ def _write_shard(
     os.chmod(path, _PUBLIC_MODE)
     rec: dict[str, Any] = {"path": entry["path"], "rows": table.num_rows, "bytes": size, "sha256": digest}
     if not images:
-        from drivecore.cards.render import STAT_COLUMNS, shard_counts
+        from drivecore.cards.render import shard_counts
 
-        rec["card_counts"] = shard_counts(table.select([c for c in STAT_COLUMNS if c in table.column_names]))
+        rec["card_counts"] = shard_counts(table)
         rec["split"] = entry["split"]
         rec["counts"] = {col: _value_counts(table.column(col)) for col in w.count_by}
     return rec

@@ -5,7 +5,6 @@ map, an off-grid timeline; the default config, route instructions and padded win
 
 from __future__ import annotations
 
-import dataclasses
 import importlib
 import json
 import re
@@ -24,6 +23,7 @@ from drivecore.store import SceneStore
 from drivevqa.describe import STRUCTURED_PARTS, TEXT_FIELDS, describe
 from drivevqa.generate import DriveVQAConfig, log_candidates, sample_times_for
 from drivevqa.templates import _FIELD, load_templates, render
+from tests.drivecore.test_behavior_cache import _shifted
 from tests.drivecore.test_features_logs import lane_change_log, straight_log, turn_log
 from tests.drivevqa.helpers import store_of, with_cameras
 
@@ -60,10 +60,7 @@ def _logs() -> list[Log]:
     ]
     nomap = straight_log(n_steps=140, log_id="nomap")
     nomap.map = VectorMap()
-    shifted = straight_log(n_steps=140, log_id="shifted")
-    shifted = dataclasses.replace(
-        shifted, ego=dataclasses.replace(shifted.ego, t_ns=(shifted.ego.t_ns + 37_000_000).astype(np.int64))
-    )
+    shifted = _shifted(straight_log(n_steps=140, log_id="shifted"), 37_000_000)
     logs = [
         turn_log("left", n_steps=160),
         turn_log("right", n_steps=160, steering=True),
