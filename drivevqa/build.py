@@ -17,6 +17,7 @@ import pyarrow as pa
 
 from drivecore.config import to_dict
 from drivecore.errors import DriveCoreError
+from drivecore.gc_freeze import frozen_heap
 from drivecore.hashing import config_hash, sha256_hex
 from drivecore.ingest import IngestOptions, detect_source
 from drivecore.shards import DatasetWriter
@@ -281,6 +282,7 @@ def _map(
     return res
 
 
+@frozen_heap()  # the caller's heap out of the collector's sweeps during the build
 def build(
     sources: Sequence[str | Path],
     out: str | Path,
