@@ -11,6 +11,8 @@ host is shared), each file deleted untimed before its next write:
   writer before ``drivecore.direct_io``);
 * ``direct``: ``DirectFile`` with ``O_DIRECT`` (aligned 1 MiB blocks written by a background
   thread, the padded tail cut back with ``ftruncate``), then ``sync``;
+* ``direct 4 MiB blocks``: the same with the block size of the store's ``images.bin``
+  (:data:`drivecore.store.IMAGES_BLOCK`: fewer, larger device requests);
 * ``direct-off``: ``DirectFile`` with ``DRIVECORE_DIRECT_IO=0`` (the same blocks through the
   page cache: its fallback on file systems without ``O_DIRECT``).
 
@@ -35,6 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from bench._common import table, write_json  # noqa: E402
 from drivecore import direct_io  # noqa: E402
 from drivecore.direct_io import DirectFile  # noqa: E402
+from drivecore.store import IMAGES_BLOCK  # noqa: E402
 
 
 def plain(path: Path, chunks: list[bytes]) -> None:
@@ -45,11 +48,15 @@ def plain(path: Path, chunks: list[bytes]) -> None:
         os.fsync(f.fileno())
 
 
-def direct(path: Path, chunks: list[bytes]) -> None:
-    with DirectFile(path) as f:
+def direct(path: Path, chunks: list[bytes], block: int = direct_io.BLOCK) -> None:
+    with DirectFile(path, block=block) as f:
         for c in chunks:
             f.write(c)
         f.sync()
+
+
+def direct_images_block(path: Path, chunks: list[bytes]) -> None:
+    direct(path, chunks, block=IMAGES_BLOCK)
 
 
 def main() -> None:
@@ -65,7 +72,12 @@ def main() -> None:
     chunks = [rng(size) for _ in range(n)]
     want = hashlib.sha256(b"".join(chunks)).hexdigest()
     root = Path(tempfile.mkdtemp(prefix="bench-dio-", dir=a.dir or None))
-    variants = {"plain": ("1", plain), "direct": ("1", direct), "direct-off": ("0", direct)}
+    variants = {
+        "plain": ("1", plain),
+        "direct": ("1", direct),
+        f"direct {IMAGES_BLOCK >> 20} MiB blocks (images.bin)": ("1", direct_images_block),
+        "direct-off": ("0", direct),
+    }
     cpu: dict[str, list[float]] = {k: [] for k in variants}
     wall: dict[str, list[float]] = {k: [] for k in variants}
     used_direct = False

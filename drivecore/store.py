@@ -51,7 +51,7 @@ from drivecore.atomic_io import atomic_write_json
 from drivecore.direct_io import DirectFile
 from drivecore.errors import StoreError
 from drivecore.hashing import IMAGE_DIGEST, IMAGE_DIGEST_BYTES, file_sha256, image_digest
-from drivecore.parquet_io import read_small_parquet
+from drivecore.parquet_io import polyline_column, read_small_parquet
 from drivecore.schema import (
     AGENT_STATE_FIELDS,
     CONTROL_FIELDS,
@@ -106,6 +106,9 @@ def _unflat(vals: list[float] | None) -> np.ndarray | None:
 
 def _unflat_req(vals: list[float] | None) -> np.ndarray:
     return np.zeros((0, 2)) if vals is None else np.asarray(vals, np.float64).reshape(-1, 2)
+
+
+_LANE_POLYLINES = ("centerline", "left_boundary", "right_boundary")  # read by polyline_column
 
 
 # --------------------------------------------------------------------------------------------
@@ -218,6 +221,13 @@ class _ImageIndex:
         )
 
 
+# Direct-write block of images.bin: a log's images are tens of megabytes, and each direct write
+# costs the kernel a page pinning and a device request; 4 MiB writes (the device's largest
+# request here) took 3-4 ms of system time for 34 MB against 6-7 ms with 1 MiB ones, for 12 MiB
+# more of reused buffers (bench/direct_io.py measures both).
+IMAGES_BLOCK = 4 << 20
+
+
 class LogWriter:
     """Streams one log into the store: images are appended to ``images.bin`` as they come, so
     memory does not grow with the log; :meth:`finish` writes the tables and then the manifest.
@@ -236,7 +246,7 @@ class LogWriter:
             shutil.rmtree(self.stage)
         self.stage.mkdir(parents=True)
         # bulk bytes written once and not read back here: past the page cache where possible
-        self._bin = DirectFile(self.stage / "images.bin")
+        self._bin = DirectFile(self.stage / "images.bin", block=IMAGES_BLOCK)
         self._offset = 0
         self._index = _ImageIndex()
 
@@ -631,40 +641,59 @@ class LogReader:
 
     @functools.cached_property
     def map(self) -> VectorMap:
-        lanes = []
-        for r in self._table("lanes.parquet").to_pylist():
-            lanes.append(
-                Lane(
-                    id=r["id"],
-                    centerline=_unflat_req(r["centerline"]),
-                    left_boundary=_unflat(r["left_boundary"]),
-                    right_boundary=_unflat(r["right_boundary"]),
-                    kind=r["kind"],
-                    speed_limit_mps=r["speed_limit_mps"],
-                    lane_group_id=r["lane_group_id"],
-                    index_in_group=r["index_in_group"],
-                    successors=list(r["successors"]),
-                    predecessors=list(r["predecessors"]),
-                    left_neighbor=r["left_neighbor"],
-                    right_neighbor=r["right_neighbor"],
-                    is_intersection=r["is_intersection"],
-                    traffic_light_controlled=r["traffic_light_controlled"],
-                    stop_line_ids=list(r["stop_line_ids"]),
-                )
+        # column by column (the polylines as slices of one array per column, the other columns
+        # as Python lists), not row dicts: the same values as ``to_pylist`` rows give
+        t = self._table("lanes.parquet")
+        col = {c: t.column(c).to_pylist() for c in t.column_names if c not in _LANE_POLYLINES}
+        polys = {c: polyline_column(t, c) for c in _LANE_POLYLINES}
+        empty = np.zeros((0, 2))
+        lanes = [
+            Lane(
+                id=col["id"][k],
+                centerline=empty.copy() if polys["centerline"][k] is None else polys["centerline"][k],
+                left_boundary=polys["left_boundary"][k],
+                right_boundary=polys["right_boundary"][k],
+                kind=col["kind"][k],
+                speed_limit_mps=col["speed_limit_mps"][k],
+                lane_group_id=col["lane_group_id"][k],
+                index_in_group=col["index_in_group"][k],
+                successors=list(col["successors"][k]),
+                predecessors=list(col["predecessors"][k]),
+                left_neighbor=col["left_neighbor"][k],
+                right_neighbor=col["right_neighbor"][k],
+                is_intersection=col["is_intersection"][k],
+                traffic_light_controlled=col["traffic_light_controlled"][k],
+                stop_line_ids=list(col["stop_line_ids"][k]),
             )
+            for k in range(t.num_rows)
+        ]
+
+        def required(p: np.ndarray | None) -> np.ndarray:
+            return empty.copy() if p is None else p
+
+        t = self._table("crosswalks.parquet")
         cws = [
-            Crosswalk(r["id"], _unflat_req(r["polygon"]))
-            for r in self._table("crosswalks.parquet").to_pylist()
+            Crosswalk(i, required(p))
+            for i, p in zip(t.column("id").to_pylist(), polyline_column(t, "polygon"))
         ]
+        t = self._table("stop_lines.parquet")
         sls = [
-            StopLine(r["id"], _unflat_req(r["polygon"]), r["kind"], list(r["lane_ids"]))
-            for r in self._table("stop_lines.parquet").to_pylist()
+            StopLine(i, required(p), kind, list(lids))
+            for i, p, kind, lids in zip(
+                t.column("id").to_pylist(),
+                polyline_column(t, "polygon"),
+                t.column("kind").to_pylist(),
+                t.column("lane_ids").to_pylist(),
+            )
         ]
+        t = self._table("areas.parquet")
         areas = [
-            Area(r["id"], _unflat_req(r["polygon"]), r["kind"])
-            for r in self._table("areas.parquet").to_pylist()
+            Area(i, required(p), kind)
+            for i, p, kind in zip(
+                t.column("id").to_pylist(), polyline_column(t, "polygon"), t.column("kind").to_pylist()
+            )
         ]
-        drivable = [_unflat(r["polygon"]) for r in self._table("drivable.parquet").to_pylist()]
+        drivable = polyline_column(self._table("drivable.parquet"), "polygon")
         return VectorMap(lanes, cws, sls, areas, [p for p in drivable if p is not None])
 
     @functools.cached_property

@@ -120,7 +120,11 @@ def test_store_files_are_the_same_with_and_without_direct_writes(tmp_path, monke
     from drivecore.testing import straight_road_log
     from tests.drivevqa.helpers import with_cameras
 
+    import drivecore.store as store_mod
+
     log = with_cameras(straight_road_log(40), cams=("CAM_F0", "CAM_B0"))
+    # blocks smaller than the test's images.bin, so the direct path writes several whole blocks
+    monkeypatch.setattr(store_mod, "IMAGES_BLOCK", 2 * direct_io.ALIGN)
     out = {}
     for flag in ("1", "0"):
         monkeypatch.setenv(direct_io.ENV, flag)
@@ -128,4 +132,4 @@ def test_store_files_are_the_same_with_and_without_direct_writes(tmp_path, monke
         out[flag] = {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
         SceneStore(tmp_path / f"store-{flag}").open(log.meta.log_id).verify()
     assert out["1"] == out["0"]
-    assert len(out["1"]["images.bin"]) > 0
+    assert len(out["1"]["images.bin"]) > 3 * store_mod.IMAGES_BLOCK
