@@ -100,6 +100,19 @@ def _polygons(rings: list[np.ndarray]) -> list[shapely.Geometry]:
     return list(shapely.polygons(shapely.linearrings(flat, indices=idx)))
 
 
+def _stop_geometries(polys: list[np.ndarray]) -> list[shapely.Geometry]:
+    """``[Polygon(p) if len(p) >= 3 else LineString(p) for p in polys]``, the polygons made in
+    one bulk call (the same coordinates, so the same geometries)."""
+    out: list[shapely.Geometry | None] = [None] * len(polys)
+    ring = [k for k, p in enumerate(polys) if len(p) >= 3]
+    for k, g in zip(ring, _polygons([polys[k] for k in ring])):
+        out[k] = g
+    for k, p in enumerate(polys):
+        if out[k] is None:
+            out[k] = shapely.LineString(p)
+    return out  # type: ignore[return-value]
+
+
 def _offset(center: np.ndarray, dist: float) -> np.ndarray:
     d = np.gradient(center, axis=0) if len(center) > 1 else np.array([[1.0, 0.0]])
     n = np.stack([-d[:, 1], d[:, 0]], -1)
@@ -125,10 +138,7 @@ class MapIndex:
         self._cw_polys = _polygons([c.polygon for c in vmap.crosswalks if len(c.polygon) >= 3])
         self._cw_ids = [c.id for c in vmap.crosswalks if len(c.polygon) >= 3]
         self._cw_tree = STRtree(self._cw_polys)
-        self._stop_polys = [
-            shapely.Polygon(s.polygon) if len(s.polygon) >= 3 else shapely.LineString(s.polygon)
-            for s in vmap.stop_lines
-        ]
+        self._stop_polys = _stop_geometries([s.polygon for s in vmap.stop_lines])
         self._inter_polys = _polygons(
             [a.polygon for a in vmap.areas if a.kind == AreaKind.INTERSECTION and len(a.polygon) >= 3]
         )
@@ -140,6 +150,8 @@ class MapIndex:
         self._polys_arr = np.array(self._polys, dtype=object)
         self._cw_arr = np.array(self._cw_polys, dtype=object)
         self._inter_tree = STRtree(self._inter_polys)
+        self._inter_arr = np.array(self._inter_polys, dtype=object)
+        self._stop_arr = np.array(self._stop_polys, dtype=object)
         self._groups: dict[str, list[Lane]] = {}
         for ln in self.lanes:
             if ln.lane_group_id:
@@ -512,7 +524,10 @@ class MapIndex:
             n = int(np.searchsorted(s, max_length_m, side="right"))
             end = np.array([np.interp(max_length_m, s, xy[:, 0]), np.interp(max_length_m, s, xy[:, 1])])
             xy = np.concatenate([xy[:n], end[None]])
-            s = arc_length(xy)
+            # = arc_length(xy): the cumulative sum is sequential, so its first n values are the
+            # ones already at hand and the last adds the one new step
+            step = xy[n] - xy[n - 1]
+            s = np.append(s[:n], s[n - 1] + np.hypot(step[0], step[1]))
             keep = [k for k, (a, _) in enumerate(spans) if a < max_length_m or k == 0]
             spans = [(spans[k][0], min(spans[k][1], max_length_m)) for k in keep]
             ids = [ids[k] for k in keep]
@@ -538,9 +553,10 @@ class MapIndex:
 
         return min(pool, key=lambda sid: (turn(sid), sid))
 
-    def distances_along(self, path: PathAhead) -> dict[str, float | None]:
+    def distances_along(self, path: PathAhead, crosswalk: bool = True) -> dict[str, float | None]:
         """Distance (m) along ``path`` to the first intersection, stop line and crosswalk (None
-        when there is none on the path; 0 when the path starts inside one)."""
+        when there is none on the path; 0 when the path starts inside one). ``crosswalk=False``
+        skips the crosswalk query (its entry is then None) for callers that do not read it."""
         out: dict[str, float | None] = {"intersection": None, "stop_line": None, "crosswalk": None}
         if len(path.xy) == 0:
             return out
@@ -550,26 +566,30 @@ class MapIndex:
                 break
         line = shapely.LineString(path.xy) if len(path.xy) > 1 else shapely.Point(path.xy[0])
 
-        def first_inside(polys: list[shapely.Geometry]) -> float | None:
-            # entry = the smallest arc length of the path's intersection with any polygon
+        def first_inside(polys: np.ndarray) -> float | None:
+            # entry = the smallest arc length of the path's intersection with any polygon; the
+            # polygons' intersections and their points' positions in one call each (elementwise
+            # the calls a polygon at a time made), the minimum folded polygon by polygon as then
+            if not len(polys):
+                return None
+            inters = shapely.intersection(line, polys)
+            inters = inters[~shapely.is_empty(inters)]
+            if not len(inters):
+                return None
+            coords, owner = shapely.get_coordinates(inters, return_index=True)
+            pos = shapely.line_locate_point(line, shapely.points(coords))
+            starts = np.flatnonzero(np.r_[True, owner[1:] != owner[:-1]])
             best: float | None = None
-            for poly in polys:
-                inter = line.intersection(poly)
-                if inter.is_empty:
-                    continue
-                pts = shapely.points(shapely.get_coordinates(inter))
-                v = float(np.min(shapely.line_locate_point(line, pts)))
+            for v in np.minimum.reduceat(pos, starts).tolist():
                 best = v if best is None else min(best, v)
             return best
 
-        near = [self._inter_polys[int(k)] for k in self._inter_tree.query(line, predicate="intersects")]
-        v = first_inside(near)
+        v = first_inside(self._inter_arr[self._inter_tree.query(line, predicate="intersects")])
         if v is not None and (out["intersection"] is None or v < out["intersection"]):
             out["intersection"] = v
-        stops = self._stop_tree.query(line, predicate="intersects")
-        out["stop_line"] = first_inside([self._stop_polys[int(k)] for k in stops])
-        cw = self._cw_tree.query(line, predicate="intersects")
-        out["crosswalk"] = first_inside([self._cw_polys[int(k)] for k in cw])
+        out["stop_line"] = first_inside(self._stop_arr[self._stop_tree.query(line, predicate="intersects")])
+        if crosswalk:
+            out["crosswalk"] = first_inside(self._cw_arr[self._cw_tree.query(line, predicate="intersects")])
         return out
 
 

@@ -314,3 +314,16 @@ def ego_center_xy(meta: LogMeta, x: float, y: float, yaw: float) -> tuple[float,
         return float(x), float(y)
     off = float(meta.ego_rear_axle_to_center_m)
     return float(x + off * np.cos(yaw)), float(y + off * np.sin(yaw))
+
+
+def ego_centers_xy(
+    meta: LogMeta, x: np.ndarray, y: np.ndarray, yaw: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`ego_center_xy` of many poses at once (world m; float64 arrays): elementwise the
+    same arithmetic (``x + off * cos(yaw)``), so each value equals the single call's."""
+    xa, ya = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    if meta.ego_reference == EgoReference.CENTER:
+        return xa.copy(), ya.copy()
+    off = float(meta.ego_rear_axle_to_center_m)
+    yw = np.asarray(yaw, np.float64)
+    return xa + off * np.cos(yw), ya + off * np.sin(yw)

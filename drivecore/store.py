@@ -51,7 +51,7 @@ from drivecore.atomic_io import atomic_write_json
 from drivecore.direct_io import DirectFile
 from drivecore.errors import StoreError
 from drivecore.hashing import IMAGE_DIGEST, IMAGE_DIGEST_BYTES, file_sha256, image_digest
-from drivecore.parquet_io import polyline_column, read_small_parquet
+from drivecore.parquet_io import column_pylist, polyline_column, read_small_parquet
 from drivecore.schema import (
     AGENT_STATE_FIELDS,
     CONTROL_FIELDS,
@@ -644,13 +644,17 @@ class LogReader:
         # column by column (the polylines as slices of one array per column, the other columns
         # as Python lists), not row dicts: the same values as ``to_pylist`` rows give
         t = self._table("lanes.parquet")
-        col = {c: t.column(c).to_pylist() for c in t.column_names if c not in _LANE_POLYLINES}
+        col = {c: column_pylist(t, c) for c in t.column_names if c not in _LANE_POLYLINES}
         polys = {c: polyline_column(t, c) for c in _LANE_POLYLINES}
         empty = np.zeros((0, 2))
+
+        def required(p: np.ndarray | None) -> np.ndarray:
+            return empty.copy() if p is None else p
+
         lanes = [
             Lane(
                 id=col["id"][k],
-                centerline=empty.copy() if polys["centerline"][k] is None else polys["centerline"][k],
+                centerline=required(polys["centerline"][k]),
                 left_boundary=polys["left_boundary"][k],
                 right_boundary=polys["right_boundary"][k],
                 kind=col["kind"][k],
@@ -667,10 +671,6 @@ class LogReader:
             )
             for k in range(t.num_rows)
         ]
-
-        def required(p: np.ndarray | None) -> np.ndarray:
-            return empty.copy() if p is None else p
-
         t = self._table("crosswalks.parquet")
         cws = [
             Crosswalk(i, required(p))
@@ -705,9 +705,9 @@ class LogReader:
 
     @functools.cached_property
     def tags(self) -> list[ScenarioTag]:
-        return [
-            ScenarioTag(r["t_ns"], r["type"], r["agent_id"]) for r in self._table("tags.parquet").to_pylist()
-        ]
+        t = self._table("tags.parquet")  # column by column: the values row dicts hold
+        cols = [column_pylist(t, c) for c in ("t_ns", "type", "agent_id")]
+        return [ScenarioTag(ts, ty, a) for ts, ty, a in zip(*cols)]
 
     @functools.cached_property
     def _image_index(self) -> pa.Table:
@@ -722,7 +722,7 @@ class LogReader:
     def images(self) -> list[ImageRecord]:
         t = self._image_index
         names = ("camera", "t_ns", "format", "width", "height", self._digest_column)
-        cols = {c: t.column(c).to_pylist() for c in names}
+        cols = {c: column_pylist(t, c) for c in names}
         return [
             ImageRecord(
                 cols["camera"][i],
@@ -799,8 +799,8 @@ class LogReader:
         """The image index by (camera, t_ns): (offset, length, content id (hex digest), format,
         width, height); offset and length in bytes into ``images.bin``, width and height in pixels."""
         t = self._image_index
-        cols = [
-            t.column(c).to_pylist()
+        cols = [  # column_pylist: to_pylist's values (the integer columns through numpy)
+            column_pylist(t, c)
             for c in ("camera", "t_ns", "offset", "length", self._digest_column, "format", "width", "height")
         ]
         return {(c, int(x)): (o, n, s, f, w, h) for c, x, o, n, s, f, w, h in zip(*cols)}

@@ -148,7 +148,9 @@ class Description:
 
     @cached_property
     def state(self) -> Any:
-        return ego_state_now(self.source, self.t_ns)
+        # the ego state's fields the texts and the structured form read: its lane position and
+        # crosswalk distance are left out (the ``lane`` property is the lane position query)
+        return ego_state_now(self.source, self.t_ns, lane=False, crosswalk=False)
 
     @cached_property
     def motion(self) -> tuple[float, float, float]:

@@ -12,6 +12,7 @@ Generation runs in three phases so that any number of workers gives the same byt
 
 from __future__ import annotations
 
+from bisect import bisect_left, bisect_right
 from collections import Counter, defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -20,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from drivecore.behavior.meta_actions import prefetch_lanes
+from drivecore.behavior.state import prefetch_lead_states
 from drivecore.errors import DriveCoreError
 from drivecore.hashing import rng_for, sha256_hex, stable_id
 from drivecore.samples import SampleConfig, sample_times
@@ -141,6 +143,22 @@ def _tags_near(reader: Any, t_ns: int, window_ns: int = 500_000_000) -> list[str
     return sorted({g.type for g in reader.tags if abs(int(g.t_ns) - t_ns) <= window_ns})
 
 
+def _tags_near_many(reader: Any, times: Sequence[int], window_ns: int = 500_000_000) -> list[list[str]]:
+    """``[_tags_near(reader, t, window_ns) for t in times]``, with the log's tags sorted by time
+    once and each time's window found by two binary searches (not a scan of every tag)."""
+    tags = sorted(((int(g.t_ns), g.type) for g in reader.tags), key=lambda g: g[0])
+    if not tags:
+        return [[] for _ in times]
+    tag_t = [g[0] for g in tags]
+    out = []
+    for t in times:
+        # |tag_t - t| <= window  <=>  t - window <= tag_t <= t + window (integers)
+        lo = bisect_left(tag_t, int(t) - window_ns)
+        hi = bisect_right(tag_t, int(t) + window_ns)
+        out.append(sorted({tags[k][1] for k in range(lo, hi)}))
+    return out
+
+
 def log_candidates(reader: Any, cfg: DriveVQAConfig, templates: TemplateSet | None = None) -> LogCandidates:
     """Phase 1 for one log (a :class:`drivecore.store.LogReader`)."""
     ts = templates or load_templates(cfg.templates_path or None)
@@ -164,9 +182,12 @@ def log_candidates(reader: Any, cfg: DriveVQAConfig, templates: TemplateSet | No
     nearest = {c: _nearest_many(ct, t_arr) for c, ct in cam_times.items()}
     # the current lanes the descriptions will ask for, in one batch (no result changes)
     prefetch_lanes(reader, times)
+    # the lead-vehicle candidates at every sample time, in one interpolation (no result changes)
+    prefetch_lead_states(reader, times)
     rows: list[dict[str, Any]] = []
     seen: set[tuple[str, str, tuple[str, ...]]] = set()
     log_id = reader.log_id
+    tags_at = _tags_near_many(reader, times)
     n_map_templates = sum(1 for tpl in ts.templates if tpl.map_required)
     # the fields any template needs, in first-use order: asked once per sample, not per template
     needed = list(dict.fromkeys(n for tpl in ts.templates for n in tpl.needs))
@@ -204,7 +225,7 @@ def log_candidates(reader: Any, cfg: DriveVQAConfig, templates: TemplateSet | No
         tasks = sorted(by_task)
         order = rng.permutation(len(tasks))
         chosen = [tasks[i] for i in order[: cfg.tasks_per_sample]]
-        tags = _tags_near(reader, t)
+        tags = tags_at[k]  # = _tags_near(reader, t)
         # the fields read the description only: the same for every task of the sample (the
         # context once, the others as the templates first ask for them)
         fields = _Fields(d.text)

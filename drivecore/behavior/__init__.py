@@ -25,7 +25,14 @@ from drivecore.behavior.meta_actions import (
     meta_actions,
     prefetch_lanes,
 )
-from drivecore.behavior.state import EgoStateNow, LeadVehicle, ego_path, ego_state_now, lead_vehicle
+from drivecore.behavior.state import (
+    EgoStateNow,
+    LeadVehicle,
+    ego_path,
+    ego_state_now,
+    lead_vehicle,
+    prefetch_lead_states,
+)
 from drivecore.behavior.waypoints import (
     format_waypoints,
     future_waypoints,
@@ -61,6 +68,7 @@ __all__ = [
     "parse_instructions",
     "parse_waypoints",
     "prefetch_lanes",
+    "prefetch_lead_states",
     "project_points",
     "route_instructions",
     "route_poses",

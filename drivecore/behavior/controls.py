@@ -98,11 +98,12 @@ def control_signals(
         accel_src = DERIVED
     throttle = brake = None
     pedal_src = None
+    i_now = None  # the native step nearest to t_ns, found once for the pedals and the indicator
     if ego.throttle is not None and ego.brake is not None:
-        i = int(np.argmin(np.abs(ego.t_ns - int(t_ns))))
+        i = i_now = int(np.argmin(np.abs(ego.t_ns - int(t_ns))))
         throttle, brake, pedal_src = float(ego.throttle[i]), float(ego.brake[i]), MEASURED
     if ego.turn_indicator is not None:
-        i = int(np.argmin(np.abs(ego.t_ns - int(t_ns))))
+        i = int(np.argmin(np.abs(ego.t_ns - int(t_ns)))) if i_now is None else i_now
         ind, ind_src = TurnIndicator(int(ego.turn_indicator[i])), MEASURED
     else:
         h = min(indicator_horizon_s, 8.0)

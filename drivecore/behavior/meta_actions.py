@@ -23,7 +23,7 @@ import numpy as np
 
 from drivecore.behavior.common import DT_NS, RATE_HZ, EgoWindow, centre_of, window_view
 from drivecore.mapquery import DEFAULT_LANE_WIDTH_M, LANE_CHANGE_LEFT, detect_lane_changes, map_index
-from drivecore.samples import LogLike, ego_states_at
+from drivecore.samples import LogLike, ego_centers_xy, ego_states_at
 
 SPEED_ACTIONS = ("stop", "slow", "keep", "accelerate")
 DIRECTIONS = ("straight", "left_turn", "right_turn", "u_turn")
@@ -139,11 +139,11 @@ def prefetch_lanes(source: LogLike, times_ns: Sequence[int], cfg: MetaActionConf
     # the grid windows hold these very values (the interpolation is elementwise in time)
     st = ego_states_at(source.ego, q)
     ok = np.flatnonzero(st.valid)
-    xs, ys, yaws = st.x_m[ok], st.y_m[ok], st.yaw_rad[ok]
-    c = [centre_of(source, xs[j], ys[j], yaws[j]) for j in range(len(ok))]
-    if c:
-        cxy = np.array(c, np.float64)
-        map_index(source.map).remember_current_lanes(cxy[:, 0], cxy[:, 1], yaws)
+    if len(ok):
+        yaws = st.yaw_rad[ok]
+        # the box centres of all poses at once (elementwise the per-pose arithmetic)
+        cx, cy = ego_centers_xy(source.meta, st.x_m[ok], st.y_m[ok], yaws)
+        map_index(source.map).remember_current_lanes(cx, cy, yaws)
 
 
 def _lane_change(source: LogLike, w: EgoWindow, c: int, k: int, cfg: MetaActionConfig) -> tuple[str, str]:
@@ -155,8 +155,8 @@ def _lane_change(source: LogLike, w: EgoWindow, c: int, k: int, cfg: MetaActionC
         ks = np.append(ks, k)
     cx, cy = centre_of(source, w.pose.x, w.pose.y, w.pose.yaw)
     if index.current_lane(cx, cy, w.pose.yaw) is not None:
-        off = np.array([centre_of(source, st.x_m[j], st.y_m[j], st.yaw_rad[j]) for j in ks])
-        events = detect_lane_changes(index, off[:, 0], off[:, 1], st.yaw_rad[ks], st.valid[ks])
+        ox, oy = ego_centers_xy(source.meta, st.x_m[ks], st.y_m[ks], st.yaw_rad[ks])
+        events = detect_lane_changes(index, ox, oy, st.yaw_rad[ks], st.valid[ks])
         if not events:
             return "none", "map"
         return ("left" if events[0][1] == LANE_CHANGE_LEFT else "right"), "map"

@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import weakref
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from drivecore.behavior.common import centre_of, project_points, window_view
 from drivecore.mapquery import LanePosition, PathAhead, map_index
-from drivecore.samples import LogLike, agent_states_at
-from drivecore.schema import AgentType
+from drivecore.samples import AgentStates, LogLike, agent_states_at
+from drivecore.schema import AgentTracks, AgentType
 
 LEAD_TYPES = (AgentType.VEHICLE, AgentType.TRUCK_BUS, AgentType.MOTORCYCLE, AgentType.BICYCLE)
 
@@ -64,14 +67,13 @@ def lead_vehicle(
     ag = source.agents
     if len(ag) == 0 or len(path_xy) < 2:
         return None
-    idx = _lead_rows(ag.types)
-    if len(idx) == 0:
+    got = _lead_states(source, ag, int(t_ns))
+    if got is None:
         return None
-    st = agent_states_at(ag, np.array([int(t_ns)]), idx)
-    ok = st.valid[:, 0]
+    idx, x, y, vx, vy, ok = got
     if not ok.any():
         return None
-    pts = np.stack([st.x_m[ok, 0], st.y_m[ok, 0]], -1)
+    pts = np.stack([x[ok], y[ok]], -1)
     s, lat = project_points(path_xy, pts)
     path_len = float(np.hypot(*np.diff(path_xy, axis=0).T).sum())
     inside = (s > 0) & (s <= path_len) & (np.abs(lat) <= max_lateral_m)
@@ -86,9 +88,75 @@ def lead_vehicle(
     tangent = path_xy[seg + 1] - path_xy[seg]
     tangent = tangent / max(float(np.hypot(*tangent)), 1e-9)
     kk = np.flatnonzero(ok)[k]
-    v_along = float(st.vx_mps[kk, 0] * tangent[0] + st.vy_mps[kk, 0] * tangent[1])
+    v_along = float(vx[kk] * tangent[0] + vy[kk] * tangent[1])
     gap = d - float(ag.length_m[a]) / 2.0 - float(source.meta.ego_length_m) / 2.0
     return LeadVehicle(aid, d, gap, v_along, AgentType(int(ag.types[a])), float(ag.length_m[a]))
+
+
+@dataclass
+class _LeadStates:
+    """The lead-type rows of one agent track set and their states at some sample times (one
+    column per time, in ``col``)."""
+
+    rows: np.ndarray
+    col: dict[int, int]
+    states: AgentStates
+
+
+# per agent tracks (treated as immutable once read, like the ego grids); the times a source's
+# agents will be asked at, until its agents are first read (so a log is not read for them early)
+_LEAD: weakref.WeakKeyDictionary[AgentTracks, _LeadStates] = weakref.WeakKeyDictionary()
+_PENDING: weakref.WeakKeyDictionary[Any, np.ndarray] = weakref.WeakKeyDictionary()
+
+
+def prefetch_lead_states(source: LogLike, times_ns: Sequence[int]) -> None:
+    """Have the lead-type agents interpolated at all of ``times_ns`` in one call (when
+    :func:`lead_vehicle` first needs the source's agents, so the agents are not read for a log
+    that never asks), remembered for the log's agents, so that :func:`lead_vehicle` at those
+    times reads a column instead of interpolating alone. The interpolation is elementwise in
+    time, so a column holds bit for bit what the single-time call gives; no result changes
+    (another time is interpolated alone)."""
+    q = np.unique(np.asarray(times_ns, np.int64))
+    if not len(q):
+        return
+    try:
+        _PENDING[source] = q
+    except TypeError:  # a source that takes no weak reference: interpolated now
+        _batch_lead_states(source.agents, q)
+
+
+def _batch_lead_states(ag: AgentTracks, q: np.ndarray) -> None:
+    if len(ag) == 0:
+        return
+    rows = _lead_rows(ag.types)
+    if len(rows):
+        _LEAD[ag] = _LeadStates(rows, {t: k for k, t in enumerate(q.tolist())}, agent_states_at(ag, q, rows))
+
+
+def _lead_states(
+    source: LogLike, ag: AgentTracks, t_ns: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """(rows, x, y, vx, vy, valid) of the lead-type agents ``ag`` (the source's) at ``t_ns``
+    (world frame; one value per row), from :func:`prefetch_lead_states` where it holds the
+    time; None without such rows."""
+    pre = _LEAD.get(ag)
+    if pre is None and _PENDING:
+        try:
+            q = _PENDING.pop(source, None)
+        except TypeError:
+            q = None
+        if q is not None:
+            _batch_lead_states(ag, q)
+            pre = _LEAD.get(ag)
+    k = None if pre is None else pre.col.get(t_ns)
+    if pre is None or k is None:
+        rows = _lead_rows(ag.types)
+        if len(rows) == 0:
+            return None
+        st, k = agent_states_at(ag, np.array([t_ns]), rows), 0
+    else:
+        rows, st = pre.rows, pre.states
+    return rows, st.x_m[:, k], st.y_m[:, k], st.vx_mps[:, k], st.vy_mps[:, k], st.valid[:, k]
 
 
 def _lead_rows(types: np.ndarray) -> np.ndarray:
@@ -101,19 +169,24 @@ def _lead_rows(types: np.ndarray) -> np.ndarray:
     return np.flatnonzero(lead)
 
 
-def ego_state_now(source: LogLike, t_ns: int, horizon_m: float = 120.0) -> EgoStateNow:
+def ego_state_now(
+    source: LogLike, t_ns: int, horizon_m: float = 120.0, *, lane: bool = True, crosswalk: bool = True
+) -> EgoStateNow:
     """Describe the ego at ``t_ns``: speed, acceleration, yaw rate, lane position, distances to
-    the next intersection / stop line / crosswalk along the path, and the lead vehicle."""
+    the next intersection / stop line / crosswalk along the path, and the lead vehicle.
+
+    ``lane=False`` / ``crosswalk=False`` skip the lane position / crosswalk query (that field is
+    then None; every other field is the same) for callers that do not read it."""
     w = window_view(source, t_ns, 0.0, 0.0)
     st, c = w.states, w.cur
     cx, cy = centre_of(source, w.pose.x, w.pose.y, w.pose.yaw)
     index = map_index(source.map)
-    lane = index.lane_position(cx, cy, w.pose.yaw)
+    lane_pos = index.lane_position(cx, cy, w.pose.yaw) if lane else None
     path, straight = ego_path(source, t_ns, horizon_m)
     dists: dict[str, float | None] = {"intersection": None, "stop_line": None, "crosswalk": None}
     lead_path = straight
     if path is not None and len(path.xy) >= 2:
-        dists = index.distances_along(path)
+        dists = index.distances_along(path, crosswalk=crosswalk)
         lead_path = path.xy
     return EgoStateNow(
         t_ns=int(t_ns),
@@ -121,7 +194,7 @@ def ego_state_now(source: LogLike, t_ns: int, horizon_m: float = 120.0) -> EgoSt
         accel_mps2=float(st.ax_mps2[c]),
         lateral_accel_mps2=float(st.ay_mps2[c]),
         yaw_rate_radps=float(st.yaw_rate_radps[c]),
-        lane=lane,
+        lane=lane_pos,
         dist_to_intersection_m=dists["intersection"],
         dist_to_stop_line_m=dists["stop_line"],
         dist_to_crosswalk_m=dists["crosswalk"],
