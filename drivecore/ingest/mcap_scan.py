@@ -96,6 +96,35 @@ def parse_record(op: int, body: bytes | memoryview) -> Any:
 _LOCAL = threading.local()
 
 
+def _chunk_buffer(size: int) -> bytearray:
+    """A buffer of at least ``size`` bytes for a chunk's decompressed records, reused from this
+    thread's last two when no view of one is alive.
+
+    A fresh multi-megabyte buffer per chunk is faulted in page by page as the decompressor
+    writes it: on the ingest bench that was ~2900 page faults per 34 MB log, against 190 with
+    reuse (``perf stat -e page-faults``). Reuse is safe because a ``bytearray`` knows its
+    exports: resizing one that any memoryview (a message payload, a slice of one, a numpy or
+    Arrow buffer made from one) still refers to raises :class:`BufferError`, and then the next
+    buffer, or a new one, is taken. Two are kept, since the caller usually still holds the last
+    record of the previous chunk while the next one is read."""
+    pool: list[bytearray] | None = getattr(_LOCAL, "chunks", None)
+    if pool is None:
+        pool = _LOCAL.chunks = []
+    for buf in pool:
+        if len(buf) >= size:
+            try:
+                buf.append(0)  # a resize: refused while a view exists
+                del buf[-1]
+                return buf
+            except BufferError:
+                continue
+    buf = bytearray(size + (size >> 3))  # headroom, so that slightly larger chunks fit
+    if len(pool) >= 2:
+        pool.pop(0)
+    pool.append(buf)
+    return buf
+
+
 def _zstd() -> Any:
     """This thread's zstd decompressor: one per thread (they are not thread-safe), reused for
     every chunk, as a new one costs about as much as decompressing a small chunk."""
@@ -107,13 +136,28 @@ def _zstd() -> Any:
     return d
 
 
-def decompress(compression: str, data: memoryview, size: int) -> bytes:
+def decompress(compression: str, data: memoryview, size: int) -> bytes | memoryview:
     """A chunk's records, uncompressed (``size`` bytes as its header says), in a buffer of their
-    own (``data`` may be a view into a read buffer that is reused for the next chunk)."""
+    own (``data`` may be a view into a read buffer that is reused for the next chunk); zstd
+    chunks into a reused buffer (:func:`_chunk_buffer`), whose view is returned."""
     if compression == "":
         return bytes(data)
     if compression == "zstd":
-        return _zstd().decompress(data, max_output_size=size)
+        out = memoryview(_chunk_buffer(size))[:size]
+        with _zstd().stream_reader(data, closefd=False) as reader:
+            pos = 0
+            while pos < size:
+                n = reader.readinto(out[pos:])
+                if n == 0:
+                    break
+                pos += n
+            if pos < size or reader.read(1):
+                raise BadChunk(
+                    f"chunk decompresses to {'fewer' if pos < size else 'more'} bytes than its "
+                    f"header says ({size})",
+                    crc=False,
+                )
+        return out
     if compression == "lz4":
         import lz4.frame
 

@@ -187,3 +187,34 @@ def test_malformed_record_in_an_unchecked_chunk(tmp_path: Path) -> None:
     damaged = [o for o in other if o[0] == ms.OP_CHUNK]
     assert len(damaged) == 1 and not damaged[0][1].crc and damaged[0][2] == start + length
     assert msgs  # later chunks still read
+
+
+def test_zstd_chunk_buffers_are_reused_only_when_no_view_is_left() -> None:
+    import zstandard
+
+    a, b = os.urandom(300_000), os.urandom(300_000)
+    za, zb = zstandard.ZstdCompressor().compress(a), zstandard.ZstdCompressor().compress(b)
+    va = ms.decompress("zstd", memoryview(za), len(a))
+    payload = va[1000:2000]  # a message payload: a slice of the chunk's view
+    del va
+    vb = ms.decompress("zstd", memoryview(zb), len(b))
+    # the first buffer is still referred to by the payload: the second chunk went elsewhere
+    assert bytes(payload) == a[1000:2000] and bytes(vb) == b
+    assert vb.obj is not payload.obj
+    first = payload.obj
+    del payload
+    vc = ms.decompress("zstd", memoryview(za), len(a))
+    assert vc.obj is first and bytes(vc) == a  # no view of it left: reused
+
+
+def test_zstd_chunk_of_the_wrong_size_is_a_bad_chunk() -> None:
+    import zstandard
+
+    data = os.urandom(5000)
+    z = zstandard.ZstdCompressor().compress(data)
+    for size in (len(data) - 1, len(data) + 1):
+        with pytest.raises(ms.BadChunk, match="than its header says") as e:
+            ms.decompress("zstd", memoryview(z), size)
+        assert not e.value.crc
+    with pytest.raises(ms.BadChunk, match="fewer bytes"):  # a torn frame
+        ms.decompress("zstd", memoryview(z[: len(z) // 2]), len(data))
