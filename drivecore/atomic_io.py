@@ -2,6 +2,11 @@
 
 A reader never sees a half-written file under its final name, so "file exists" means "file is
 complete". A crash leaves at most a ``.tmp-*`` file, which the next write replaces.
+
+``durable=False`` leaves the fsync out: the rename is still atomic for a killed process (the
+page cache holds the whole file), but after a machine crash the file may be missing, empty or
+torn. Only for files that are a cache of what can be recomputed, read by code that treats an
+unreadable copy as absent (e.g. a dataset merge's per-shard done records).
 """
 
 from __future__ import annotations
@@ -16,8 +21,9 @@ from typing import IO, Any
 
 
 @contextlib.contextmanager
-def atomic_open(path: str | Path, mode: str = "wb") -> Iterator[IO[Any]]:
-    """Open a temp file beside ``path``; on clean exit it is fsynced and renamed onto ``path``."""
+def atomic_open(path: str | Path, mode: str = "wb", *, durable: bool = True) -> Iterator[IO[Any]]:
+    """Open a temp file beside ``path``; on clean exit it is fsynced (unless ``durable=False``)
+    and renamed onto ``path``."""
     if "w" not in mode:
         raise ValueError("atomic_open is for writing")
     path = Path(path)
@@ -27,7 +33,8 @@ def atomic_open(path: str | Path, mode: str = "wb") -> Iterator[IO[Any]]:
         with os.fdopen(fd, mode) as f:
             yield f
             f.flush()
-            os.fsync(f.fileno())
+            if durable:
+                os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
@@ -35,18 +42,20 @@ def atomic_open(path: str | Path, mode: str = "wb") -> Iterator[IO[Any]]:
         raise
 
 
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    with atomic_open(path, "wb") as f:
+def atomic_write_bytes(path: str | Path, data: bytes, *, durable: bool = True) -> None:
+    with atomic_open(path, "wb", durable=durable) as f:
         f.write(data)
 
 
-def atomic_write_text(path: str | Path, text: str) -> None:
-    atomic_write_bytes(path, text.encode("utf-8"))
+def atomic_write_text(path: str | Path, text: str, *, durable: bool = True) -> None:
+    atomic_write_bytes(path, text.encode("utf-8"), durable=durable)
 
 
-def atomic_write_json(path: str | Path, obj: Any) -> None:
+def atomic_write_json(path: str | Path, obj: Any, *, durable: bool = True) -> None:
     """Pretty, sorted, newline-terminated JSON, so that equal content gives equal bytes."""
-    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, ensure_ascii=False) + "\n")
+    atomic_write_text(
+        path, json.dumps(obj, indent=2, sort_keys=True, ensure_ascii=False) + "\n", durable=durable
+    )
 
 
 def clean_temp_files(folder: str | Path) -> int:

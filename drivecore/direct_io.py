@@ -298,3 +298,58 @@ class DirectFile:
             e, self._error = self._error, None
             self._finished = True
             raise e
+
+
+def _address(buf: mmap.mmap) -> int:
+    import ctypes
+
+    return ctypes.addressof(ctypes.c_char.from_buffer(buf))
+
+
+def write_whole_file(path: str | Path, buf: mmap.mmap, nbytes: int, *, sync: bool = True) -> None:
+    """Write the first ``nbytes`` of ``buf`` as the whole content of the new file ``path``
+    (created or truncated), fsynced when ``sync``; the same bytes as a :class:`DirectFile`.
+
+    For bytes already gathered in one page-aligned buffer (an anonymous map: a Parquet file
+    encoded in place, :func:`drivecore.shards.writer._write_parquet`): the whole blocks go to
+    the disk straight from ``buf`` with ``O_DIRECT`` (no copy into blocks of a writer thread),
+    the last partial block through the page cache, as :meth:`DirectFile.finish` does. Falls back
+    to a plain write where ``O_DIRECT`` is off or refused, as :class:`DirectFile` does."""
+    if nbytes < 0 or nbytes > len(buf):
+        raise ValueError(f"nbytes {nbytes} outside the buffer's {len(buf)}")
+    flags = os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_CLOEXEC", 0)
+    whole = nbytes - nbytes % ALIGN
+    fd = -1
+    direct = False
+    if whole and direct_io_enabled() and _address(buf) % ALIGN == 0:
+        try:
+            fd = os.open(path, flags | _O_DIRECT, 0o644)
+            direct = True
+        except OSError as e:
+            if e.errno not in (errno.EINVAL, errno.EOPNOTSUPP, errno.ENOTSUP):
+                raise
+    if fd < 0:
+        fd = os.open(path, flags, 0o644)
+    try:
+        mv = memoryview(buf)
+        off = 0
+        if direct:
+            import fcntl  # POSIX only, as O_DIRECT is
+
+            try:
+                while off < whole:
+                    off += os.write(fd, mv[off:whole])
+            except OSError as e:
+                if e.errno != errno.EINVAL:
+                    raise
+                # the file system took the flag at open but refuses direct writes: go on buffered
+                # from the last whole block written (every direct write so far was whole blocks)
+                off -= off % ALIGN
+                os.lseek(fd, off, os.SEEK_SET)
+            fcntl.fcntl(fd, fcntl.F_SETFL, fcntl.fcntl(fd, fcntl.F_GETFL) & ~_O_DIRECT)
+        while off < nbytes:
+            off += os.write(fd, mv[off:nbytes])
+        if sync:
+            os.fsync(fd)
+    finally:
+        os.close(fd)

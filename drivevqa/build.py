@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import contextlib
+import gc
 import logging
 import multiprocessing as mp
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -204,6 +205,21 @@ def _phase3(
     return write_log_rows(w, LogReader(Path(folder)), rows, cfg, prov, shared)
 
 
+def _phase3_handed_over(
+    args: tuple[
+        str, str, DriveVQAConfig, list[str], list[str], list[dict[str, Any]], dict[str, Any], list[str]
+    ],
+) -> list[dict[str, Any]]:
+    """:func:`_phase3` in a pool worker that leaves the log's seal (the fsyncs of its image part
+    and marker, :meth:`~drivecore.shards.DatasetWriter.seal_log`) to the parent: the worker
+    goes on with its next log while the parent's thread waits for the disk."""
+    out, folder, cfg, sources, cams, rows, prov, shared = args
+    w = _writer(Path(out), cfg, sources, cams)
+    with w.handed_over_commits() as pending:
+        write_log_rows(w, LogReader(Path(folder)), rows, cfg, prov, shared)
+    return pending
+
+
 def _shared_images(
     readers: Sequence[LogReader],
     by_log: dict[str, list[dict[str, Any]]],
@@ -256,27 +272,66 @@ def _pool(workers: int) -> cf.ProcessPoolExecutor:
     return cf.ProcessPoolExecutor(workers, mp_context=ctx)
 
 
+@contextlib.contextmanager
+def _released(pool: cf.ProcessPoolExecutor) -> Iterator[cf.ProcessPoolExecutor]:
+    """The pool, shut down on exit: after a build that went through without waiting for its
+    workers to exit (tearing down their heaps, ~15-20 ms, overlaps the merge instead of delaying
+    it; every task is done by then); after an error, with the queued tasks cancelled and the
+    running ones waited for, so no worker still writes into the output folder once the build
+    has raised."""
+    try:
+        yield pool
+    except BaseException:
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
+    pool.shutdown(wait=False)
+
+
+@contextlib.contextmanager
+def _gc_paused() -> Iterator[None]:
+    """The cyclic garbage collector off while this process only waits for pool results: their
+    unpickling (the describe phase's candidates: ~100k new containers on the 24-log bench) made
+    it run ~80 young and ~7 middle generation collections, 20-40 ms of the parent's CPU, which on
+    a two-core machine is taken from the workers. Unpickled results hold no garbage cycles;
+    collection resumes (state restored) when the block exits."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+
+
 def _map(
     fn: Callable[[Any], Any],
     items: list[Any],
     workers: int,
     progress: Callable[[], None] | None,
     pool: cf.Executor | None = None,
+    on_result: Callable[[Any], None] | None = None,
 ) -> list[Any]:
+    """``fn`` over ``items`` (results in item order); ``on_result`` sees each result as it
+    arrives (completion order)."""
     if workers <= 1 or len(items) <= 1:
         out = []
         for it in items:
             out.append(fn(it))
+            if on_result:
+                on_result(out[-1])
             if progress:
                 progress()
         return out
     res: list[Any] = [None] * len(items)
     with contextlib.ExitStack() as stack:
+        stack.enter_context(_gc_paused())
         if pool is None:
             pool = stack.enter_context(_pool(workers))
         futs = {pool.submit(fn, it): i for i, it in enumerate(items)}
         for f in cf.as_completed(futs):
             res[futs[f]] = f.result()
+            if on_result:
+                on_result(res[futs[f]])
             if progress:
                 progress()
     return res
@@ -331,7 +386,7 @@ def build(
         pool = None
         if mapper is None and workers > 1 and len(readers) > 1:
             n = min(workers, len(readers))
-            pool = stack.enter_context(_pool(n))
+            pool = stack.enter_context(_released(_pool(n)))
         t1 = bar.add_task("drivevqa: describe", total=len(readers))
         p1 = [(str(r.folder), cfg) for r in readers]
         if mapper is not None:
@@ -376,12 +431,21 @@ def build(
         ]
         if mapper is not None:
             mapper(_phase3, jobs)
-        elif workers <= 1:
-            for rd, job in zip(todo, jobs):
-                write_log_rows(writer, rd, job[5], cfg, prov, job[7])
-                bar.advance(t3)
         else:
-            _map(_phase3, jobs, workers, lambda: bar.advance(t3), pool)
+            # a log's seal (the fsyncs of its image part and marker: waits for the disk) runs on
+            # a thread of this process while the next log is written (here or in a worker)
+            with writer.deferred_commits():
+                if workers <= 1:
+                    for rd, job in zip(todo, jobs):
+                        write_log_rows(writer, rd, job[5], cfg, prov, job[7])
+                        bar.advance(t3)
+                else:
+
+                    def seal(pending: list[dict[str, Any]]) -> None:
+                        for p in pending:
+                            writer.seal_later(p)
+
+                    _map(_phase3_handed_over, jobs, workers, lambda: bar.advance(t3), pool, on_result=seal)
         if shared and any(not writer.has_log(r.log_id) for r in todo):
             # a mapper left failed logs out: a log that left its repeated images to one of them
             # is redone with the images it now has to store itself

@@ -60,6 +60,11 @@ Writing (a producer: logs in any order, from any number of processes)::
   a hard link and the merge copies no image bytes.
 * A scene-store source is fingerprinted from its logs' manifests (they hash every file), not by
   reading its images again.
+* A commit writes the log's parts, then seals it (image part fsynced and renamed, marker written
+  last). ``with w.deferred_commits():`` seals on a background thread while the producer writes
+  the next log; ``with w.handed_over_commits() as pending:`` leaves the seals (plain dicts) to
+  another writer of the folder (``w.seal_log(p)`` / ``w.seal_later(p)``: a pool worker's parent).
+  A log exists (``has_log``) only once sealed; the bytes are the same either way.
 
 Reading (the trainer; map-style, DataLoader/DDP-safe, files opened lazily per process)::
 

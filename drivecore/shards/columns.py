@@ -159,6 +159,11 @@ def _str_keys_only(obj: Any) -> bool:
     return True
 
 
+# json.dumps with these options builds a new encoder per call (a quarter of a small row's
+# encoding time); the encoder holds no state between calls, so one serves every call
+_PLAIN_ENCODER = json.JSONEncoder(sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=False)
+
+
 def fast_canonical_json(obj: Any) -> str:
     """:func:`drivecore.hashing.canonical_json`, with the C encoder where that gives the same
     text: plain JSON data (dicts with ``str`` keys, lists, str, int, finite float, bool, None).
@@ -168,7 +173,7 @@ def fast_canonical_json(obj: Any) -> str:
     keys (sorted by value, not by text), is checked for first."""
     if _str_keys_only(obj):
         try:
-            return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=False)
+            return _PLAIN_ENCODER.encode(obj)
         except (TypeError, ValueError):
             pass
     return canonical_json(obj)

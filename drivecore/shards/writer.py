@@ -10,18 +10,28 @@ hard-links that file into ``images/`` (rewriting it only to drop images an earli
 which a producer avoids by naming them up front: :meth:`LogWriter.stored_elsewhere`).
 A crash anywhere leaves complete parts and complete shards, which the rerun keeps; the result is
 byte-identical to an uninterrupted run because it is a pure function of the complete parts.
+
+Durability: a log's image part is fsynced before its marker is written (and the marker itself is
+fsynced), so a marker never names an image part a machine crash could lose; the seal (those two
+fsyncs) may run after the commit returns, on a thread or in another process
+(:meth:`DatasetWriter.deferred_commits`, :meth:`DatasetWriter.handed_over_commits`), in the
+same order. Shards, the card and the manifest are fsynced. The merge's plan hash and per-shard
+done records only save work on a rerun: they are not fsynced, and a torn one is redone.
 """
 
 from __future__ import annotations
 
+import concurrent.futures as cf
 import contextlib
 import hashlib
 import json
 import logging
+import mmap
 import os
 import re
 import shutil
-from collections.abc import Iterable, Mapping, Sequence, Set
+import threading
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence, Set
 from pathlib import Path
 from typing import Any
 
@@ -30,8 +40,8 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from drivecore.atomic_io import atomic_write_json, clean_temp_files
-from drivecore.direct_io import DirectFile
+from drivecore.atomic_io import atomic_write_bytes, atomic_write_json, clean_temp_files
+from drivecore.direct_io import DirectFile, write_whole_file
 from drivecore.hashing import canonical_json, file_sha256, fingerprint, sha256_hex, stable_id
 from drivecore.parquet_io import read_small_parquet
 from drivecore.provenance import generator_info, library_versions
@@ -68,6 +78,9 @@ _IMAGE_ROW_GROUP = 16  # images per row group: random access reads ~16 images, n
 _ROW_GROUP_TARGET_BYTES = 1 << 20
 _ROW_GROUP_MAX_ROWS = 128
 _PUBLIC_MODE = 0o644  # published files are world-readable (temp files are created 0600)
+# finalize keeps the logs' rows parts it reads for the sample-id check, for the shard writes,
+# up to this many bytes in all (parts are uncompressed: about their size in memory)
+_PART_CACHE_BYTES = 64 << 20
 # Parts are intermediate and read once: no compression, dictionaries or statistics (cheapest to
 # encode; JPEG bytes do not compress anyway).
 _PART_KW: dict[str, Any] = {"compression": "none", "use_dictionary": False, "write_statistics": False}
@@ -182,12 +195,174 @@ def _write_parquet(path: Path, table: pa.Table, **kw: Any) -> tuple[int, str]:
     are megabytes written once and not read back here, so past the page cache where the system
     allows (:mod:`drivecore.direct_io`)."""
     tmp = path.with_name(f".tmp-{path.name}.{os.getpid()}")
-    with DirectFile(tmp) as df:
-        sink = _HashingSink(df)
-        pq.write_table(table, sink, **kw)
-        df.sync()
+    size, digest = _write_parquet_unsynced(tmp, table, sync=True, **kw)
     os.replace(tmp, path)
-    return sink.size, sink.sha256.hexdigest()
+    return size, digest
+
+
+def _write_parquet_unsynced(tmp: Path, table: pa.Table, *, sync: bool = False, **kw: Any) -> tuple[int, str]:
+    """:func:`_write_parquet` into the temp file ``tmp`` itself, not renamed and (unless
+    ``sync``) not fsynced: the file holds all its bytes, :func:`_fsync_path` makes them durable
+    later (an image part is sealed after the rest of its log: :meth:`DatasetWriter.seal_log`).
+
+    The file is encoded into one page-aligned buffer by Arrow's own sink, then hashed and written
+    from it (:func:`drivecore.direct_io.write_whole_file`: whole blocks with ``O_DIRECT``, no
+    copy). Measured on the 24-log bench's 140 MB of image parts: 0.25 s of CPU against 0.33 s
+    through a Python sink, which Arrow hands a new ``bytes`` copy of every page and whose bytes
+    :class:`DirectFile` copies again into its blocks. The bytes are the same (a sink does not
+    change what the Parquet writer writes); should the encoding not fit the buffer (it is sized
+    from a generous bound, :func:`_parquet_size_bound`; a write past it raises, and the result
+    is checked: :func:`_parquet_complete`), it is redone in a larger one, then through the
+    Python sink."""
+    bound = _parquet_size_bound(table, kw)
+    for _ in range(_ENCODE_TRIES):
+        buf = _take_encode_buffer(bound)
+        try:
+            sink = pa.FixedSizeBufferWriter(pa.py_buffer(buf))
+            try:
+                pq.write_table(table, sink, **kw)
+            except (OSError, pa.ArrowException):
+                # past the buffer's end (or a bad table: the Python sink below raises it again)
+                n = -1
+            else:
+                n = sink.tell()
+            sink.close()
+            del sink
+            if n >= 0 and _parquet_complete(buf, n):
+                return n, _hash_while_writing(tmp, buf, n, sync)
+        finally:
+            _give_encode_buffer(buf)
+        bound *= 4
+    log.debug("%s: Parquet encoding exceeded its buffer; writing through a Python sink", tmp)
+    with DirectFile(tmp) as df:
+        hs = _HashingSink(df)
+        pq.write_table(table, hs, **kw)
+        if sync:
+            df.sync()
+    return hs.size, hs.sha256.hexdigest()
+
+
+def _hash_while_writing(path: Path, buf: mmap.mmap, n: int, sync: bool) -> str:
+    """Write the first ``n`` bytes of ``buf`` as ``path`` (:func:`write_whole_file`) and return
+    their sha256 hex. Both release the GIL: the file is written on a short-lived thread while
+    this one hashes, so the hash costs no wall time where the disk is the slower of the two (a
+    core otherwise idle waiting for the direct write). A small file is done in line."""
+    if n < _OVERLAP_MIN_BYTES:
+        with memoryview(buf) as mv, mv[:n] as data:
+            digest = hashlib.sha256(data).hexdigest()
+        write_whole_file(path, buf, n, sync=sync)
+        return digest
+    err: list[BaseException] = []
+
+    def write() -> None:
+        try:
+            write_whole_file(path, buf, n, sync=sync)
+        except BaseException as e:  # re-raised in the caller's thread
+            err.append(e)
+
+    t = threading.Thread(target=write, name=f"write-{path.name}", daemon=True)
+    t.start()
+    try:
+        with memoryview(buf) as mv, mv[:n] as data:
+            digest = hashlib.sha256(data).hexdigest()
+    finally:
+        t.join()
+    if err:
+        raise err[0]
+    return digest
+
+
+_OVERLAP_MIN_BYTES = 1 << 20  # below this a thread start costs about what the overlap saves
+_ENCODE_TRIES = 2
+_ENCODE_KEEP_BYTES = 64 << 20  # encode buffers up to this size are kept for the next file
+_ENCODE_POOL: list[mmap.mmap] = []
+_ENCODE_LOCK = threading.Lock()
+
+
+def _parquet_size_bound(table: pa.Table, kw: Mapping[str, Any]) -> int:
+    """A generous upper bound of the Parquet file of ``table`` (bytes): twice the data (snappy
+    can grow incompressible bytes by ~17%; plain encoding adds a length per value), 64 bytes per
+    value and column (levels, lengths), 64 KiB per row group and column (page headers and
+    statistics, up to 4 KiB per min/max), and 4 MiB for the footer. Only address space: the
+    pages of an anonymous map are touched as far as the file reaches."""
+    rows, cols = table.num_rows, max(1, table.num_columns)
+    rg = int(kw.get("row_group_size") or 1 << 20)
+    groups = max(1, -(-rows // max(1, rg)))
+    return 2 * int(table.nbytes) + 64 * rows * cols + (64 << 10) * groups * cols + (4 << 20)
+
+
+def _take_encode_buffer(size: int) -> mmap.mmap:
+    """A page-aligned anonymous map of at least ``size`` bytes (a kept one when one fits)."""
+    with _ENCODE_LOCK:
+        for i, b in enumerate(_ENCODE_POOL):
+            if len(b) >= size:
+                return _ENCODE_POOL.pop(i)
+    step = 1 << 20
+    return mmap.mmap(-1, -(-size // step) * step)
+
+
+def _give_encode_buffer(buf: mmap.mmap) -> None:
+    """Keep ``buf`` for the next file (at most two, the largest), so that its pages, once
+    faulted in, serve every later part of the process."""
+    if len(buf) > _ENCODE_KEEP_BYTES:
+        return
+    with _ENCODE_LOCK:
+        _ENCODE_POOL.append(buf)
+        _ENCODE_POOL.sort(key=len, reverse=True)
+        del _ENCODE_POOL[2:]
+
+
+def _parquet_complete(buf: mmap.mmap, n: int) -> bool:
+    """Whether the first ``n`` bytes of ``buf`` are a whole Parquet file as its writer meant it:
+    magic at both ends, a readable footer, and column chunks that follow each other from byte 4
+    to the footer without a gap or an overlap. Arrow's sink raises for a write past the buffer's
+    end (the writer then gives up); this check is the second guard that no file written from
+    the buffer can be a cut one (a refused page leaves a chunk shorter than the footer says)."""
+    if n < 12 or n > len(buf) or buf[:4] != b"PAR1" or buf[n - 4 : n] != b"PAR1":
+        return False
+    footer = int.from_bytes(buf[n - 8 : n - 4], "little")
+    end = n - 8 - footer
+    if end < 4:
+        return False
+    try:
+        with memoryview(buf) as mv:
+            meta = pq.read_metadata(pa.BufferReader(pa.py_buffer(mv[:n])))
+    except (pa.ArrowException, OSError, ValueError):
+        return False
+    spans = []
+    for g in range(meta.num_row_groups):
+        rg = meta.row_group(g)
+        for c in range(rg.num_columns):
+            cc = rg.column(c)
+            start = cc.data_page_offset
+            if cc.has_dictionary_page and cc.dictionary_page_offset is not None:
+                start = min(start, cc.dictionary_page_offset)
+            spans.append((start, start + cc.total_compressed_size))
+    pos = 4
+    for a, b in sorted(spans):
+        if a != pos:
+            return False
+        pos = b
+    return pos == end
+
+
+def _fsync_path(path: str | Path) -> None:
+    """fsync a written file by name (any descriptor of a file flushes the file's data and size)."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _write_json_cache(path: Path, obj: Any) -> None:
+    """An atomic JSON file that only saves work on a rerun (a merge's plan hash and per-shard
+    done records): renamed into place without an fsync. A killed process leaves it whole or
+    absent; a machine crash may also leave it missing or torn, which its readers treat as
+    absent (the shard is written again, to the same bytes), so its durability buys nothing.
+    Compact (the C encoder; a done record holds the shard's card counts, and pretty-printing
+    them took the pure-Python encoder several ms per shard): only this module reads it."""
+    atomic_write_bytes(path, _plain_dumps(obj).encode("utf-8"), durable=False)
 
 
 def _store_fingerprint(p: Path) -> dict[str, Any]:
@@ -565,6 +740,10 @@ class DatasetWriter:
         }
         self.identity_hash = sha256_hex(canonical_json(self.identity))[:16]
         self._complete_logs: dict[str, str] | None = None
+        # where a commit sends its pending seal (None: sealed at once; see deferred_commits)
+        self._seal_to: Callable[[dict[str, Any]], None] | None = None
+        self._sealer: tuple[cf.ThreadPoolExecutor, list[cf.Future[None]]] | None = None
+        self._part_cache: dict[str, pa.Table] = {}  # finalize's rows parts, key -> table
         self._open(overwrite)
 
     # ------------------------------------------------------------------ folder state
@@ -747,11 +926,13 @@ class DatasetWriter:
         rows_data = _table_bytes(table, **_PART_KW)
         _write_rows_part(self._logs_dir / f"{key}.rows.parquet", rows_data)
         files = {"rows": {"bytes": rows_data.size}}
+        images_tmp = None
         if ims:
             # Written once, already in its final form: the merge links it into images/ (no copy).
-            size, digest = _write_parquet(
-                self._logs_dir / f"{key}.images.parquet", img_table, **_image_parquet_kw()
-            )
+            # Under a temp name until sealed (fsynced, renamed), which may happen later.
+            tmp = self._logs_dir / f".tmp-{key}.images.parquet.{os.getpid()}"
+            size, digest = _write_parquet_unsynced(tmp, img_table, **_image_parquet_kw())
+            images_tmp = str(tmp)
             files["images"] = {"bytes": size, "sha256": digest}
         marker = {
             "log_id": log_id,
@@ -765,7 +946,90 @@ class DatasetWriter:
         }
         if shared:
             marker["shared_images"] = shared
+        pending = {"key": key, "images_tmp": images_tmp, "marker": marker}
+        if self._seal_to is None:
+            self.seal_log(pending)
+        else:
+            self._seal_to(pending)
+
+    def seal_log(self, pending: Mapping[str, Any]) -> None:
+        """Complete a committed log: its image part fsynced and renamed into place, then its
+        marker written (fsynced), the marker last, so a marker always names durable, complete
+        parts. ``pending`` is what a commit inside :meth:`handed_over_commits` gave (a plain,
+        picklable dict): any writer of the same dataset folder may seal it, e.g. the process
+        that started the worker which wrote the log. Until it is sealed the log does not exist
+        (:meth:`has_log` is False); a crash before leaves only parts a rerun overwrites."""
+        if self._complete_logs is not None:
+            return
+        key = str(pending["key"])
+        marker = pending["marker"]
+        if self._key(str(marker["log_id"])) != key:
+            raise ShardError(
+                self._logs_dir / f"{key}.json", f"seal of log {marker['log_id']!r} under another key"
+            )
+        tmp = pending.get("images_tmp")
+        if tmp is not None:
+            _fsync_path(tmp)
+            os.replace(tmp, self._logs_dir / f"{key}.images.parquet")
         atomic_write_json(self._logs_dir / f"{key}.json", marker)
+
+    @contextlib.contextmanager
+    def deferred_commits(self) -> Iterator[None]:
+        """Inside the block, a committed log is sealed (:meth:`seal_log`: the image part's and
+        the marker's fsync, which wait for the disk) on a background thread, in commit order,
+        while the caller goes on with the next log; :meth:`seal_later` queues seals handed over
+        by other processes the same way. On exit every queued seal is done (also when the block
+        raises) and the first seal error is raised. What ends up on disk, and in what order per
+        log, is what a plain commit writes; a crash before a log's seal leaves it unwritten."""
+        if self._sealer is not None:  # nested: the outer block drains
+            yield
+            return
+        ex = cf.ThreadPoolExecutor(1, thread_name_prefix="seal-logs")
+        futs: list[cf.Future[None]] = []
+        prev = self._seal_to
+        self._sealer = (ex, futs)
+        self._seal_to = self.seal_later
+        try:
+            yield
+        finally:
+            self._seal_to = prev
+            self._sealer = None
+            ex.shutdown(wait=True)
+        for f in futs:  # reached only when the block did not raise
+            f.result()
+
+    def _drain_seals(self) -> None:
+        """Wait for the seals queued so far (finalize inside a :meth:`deferred_commits` block)."""
+        if self._sealer is not None:
+            for f in list(self._sealer[1]):
+                f.result()
+
+    def seal_later(self, pending: Mapping[str, Any]) -> None:
+        """Queue :meth:`seal_log` of ``pending`` on the background thread of the enclosing
+        :meth:`deferred_commits` block (seal it now outside one). An earlier seal's error is
+        raised here, so a failing disk stops the producer early."""
+        if self._sealer is None:
+            self.seal_log(pending)
+            return
+        ex, futs = self._sealer
+        for f in futs:
+            if f.done() and f.exception() is not None:
+                f.result()
+        futs.append(ex.submit(self.seal_log, dict(pending)))
+
+    @contextlib.contextmanager
+    def handed_over_commits(self) -> Iterator[list[dict[str, Any]]]:
+        """Inside the block, committed logs are not sealed here: their pending seals (plain
+        dicts) are appended to the yielded list, for another writer of the same folder to
+        :meth:`seal_log` or :meth:`seal_later` (a pool worker returns them to its parent, whose
+        thread waits for the disk while the worker writes its next log)."""
+        out: list[dict[str, Any]] = []
+        prev = self._seal_to
+        self._seal_to = out.append
+        try:
+            yield out
+        finally:
+            self._seal_to = prev
 
     # ------------------------------------------------------------------ phase 2: merge
     def _markers(self) -> dict[str, dict[str, Any]]:
@@ -843,15 +1107,27 @@ class DatasetWriter:
             out.append({"path": shard_name(split, len(out)), "split": split, "pieces": pieces, "rows": rows})
         return out
 
-    def _check_unique_sample_ids(self, markers: Mapping[str, dict[str, Any]]) -> None:
+    def _check_unique_sample_ids(self, markers: Mapping[str, dict[str, Any]]) -> dict[str, pa.Table]:
+        """Refuse a sample id used by two logs. Returns the logs' rows parts (key -> table) when
+        they are small enough to keep for the shard writes (which would read them again), else
+        an empty dict (only the id column is read here)."""
         owner: dict[str, str] = {}
+        total = sum(int(m["files"]["rows"]["bytes"]) for m in markers.values())
+        keep = total <= _PART_CACHE_BYTES
+        parts: dict[str, pa.Table] = {}
         for key in sorted(markers, key=lambda k: markers[k]["log_id"]):
-            t = read_small_parquet(self._logs_dir / f"{key}.rows.parquet", columns=[SAMPLE_ID])
+            path = self._logs_dir / f"{key}.rows.parquet"
+            if keep:
+                t = parts[key] = read_small_parquet(path)
+                ids = t.column(SAMPLE_ID)
+            else:
+                ids = read_small_parquet(path, columns=[SAMPLE_ID]).column(0)
             lid = markers[key]["log_id"]
-            for sid in t.column(0).to_pylist():
+            for sid in ids.to_pylist():
                 other = owner.setdefault(sid, lid)
                 if other != lid:
                     raise RowError(f"log {lid}", f"sample_id {sid!r} is also used by log {other!r}")
+        return parts
 
     def finalize(
         self, card: Mapping[str, Any] | None = None, sources: Sequence[str | Path | Mapping[str, Any]] = ()
@@ -863,17 +1139,18 @@ class DatasetWriter:
         """
         if self._complete_logs is not None:
             return json.loads((self.root / MANIFEST).read_text(encoding="utf-8"))
+        self._drain_seals()
         markers = self._markers()
         if not markers:
             log.warning("%s: finalizing a dataset without any logs", self.root)
-        self._check_unique_sample_ids(markers)
+        self._part_cache = self._check_unique_sample_ids(markers)
         plan = self._plan(markers)
         plan_hash = sha256_hex(_plain_dumps(plan))
         plan_path = self.parts / "plan.json"
         done_dir = self.parts / "done"
         old = None
         if plan_path.is_file():
-            with contextlib.suppress(OSError, json.JSONDecodeError):
+            with contextlib.suppress(OSError, ValueError, AttributeError):  # torn: a new plan
                 old = json.loads(plan_path.read_text(encoding="utf-8")).get("plan_hash")
         if old != plan_hash:
             # The set of logs changed since a previous merge: its shards are not ours to keep.
@@ -882,14 +1159,17 @@ class DatasetWriter:
                     p.unlink()
             shutil.rmtree(self.root / IMAGES_DIR, ignore_errors=True)
             shutil.rmtree(done_dir, ignore_errors=True)
-            atomic_write_json(plan_path, {"plan_hash": plan_hash})
+            _write_json_cache(plan_path, {"plan_hash": plan_hash})
         done_dir.mkdir(parents=True, exist_ok=True)
         for d in (self.root, self.root / IMAGES_DIR, self._logs_dir, self.parts):
             clean_temp_files(d)  # torn writes of a killed run (finalize runs after all workers)
 
         records: list[dict[str, Any]] = []
-        for entry in plan["samples"]:
-            records.append(self._ensure_shard(entry, done_dir, markers, images=False))
+        try:
+            for entry in plan["samples"]:
+                records.append(self._ensure_shard(entry, done_dir, markers, images=False))
+        finally:
+            self._part_cache = {}
         image_records = [self._ensure_shard(e, done_dir, markers, images=True) for e in plan["images"]]
 
         # Canonical key order, as it will read back from disk, so the card renders the same
@@ -922,11 +1202,15 @@ class DatasetWriter:
         path = self.root / rel
         done = done_dir / (rel.replace("/", "__") + ".json")
         if done.is_file() and path.is_file():
-            rec = json.loads(done.read_text(encoding="utf-8"))
-            if path.stat().st_size == rec["bytes"]:
+            rec = None
+            with contextlib.suppress(OSError, ValueError):  # torn by a machine crash: redo
+                rec = json.loads(done.read_text(encoding="utf-8"))
+            if isinstance(rec, dict) and path.stat().st_size == rec.get("bytes"):
                 return dict(rec)
         rec = _write_shard(self, entry, markers, images)
-        atomic_write_json(done, rec)
+        # the shard itself is durable (fsynced before its rename); the record only saves the
+        # rewrite on a rerun
+        _write_json_cache(done, rec)
         return rec
 
     def _link_images(self, entry: Mapping[str, Any], markers: Mapping[str, Any]) -> dict[str, Any]:
@@ -1039,12 +1323,15 @@ def _image_camera_counts(
 def _write_shard(
     w: DatasetWriter, entry: Mapping[str, Any], markers: Mapping[str, Any], images: bool
 ) -> dict[str, Any]:
-    """Build one shard from its plan pieces and write it atomically; returns its record."""
+    """Build one shard from its plan pieces and write it atomically; returns its record. Rows
+    parts finalize already read (``w._part_cache``) are not read again."""
     tables = []
     kind = "images" if images else "rows"
     for piece in entry["pieces"]:
         key = piece[0]
-        part = read_small_parquet(w._logs_dir / f"{key}.{kind}.parquet")
+        part = None if images else w._part_cache.get(key)
+        if part is None:
+            part = read_small_parquet(w._logs_dir / f"{key}.{kind}.parquet")
         if images:
             tables.append(part.take(pa.array(piece[1], type=pa.int64())))
         else:
