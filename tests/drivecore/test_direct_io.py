@@ -116,11 +116,10 @@ def test_no_write_after_finish_and_bad_block_sizes(tmp_path):
 
 
 def test_store_files_are_the_same_with_and_without_direct_writes(tmp_path, monkeypatch):
+    import drivecore.store as store_mod
     from drivecore.store import SceneStore
     from drivecore.testing import straight_road_log
     from tests.drivevqa.helpers import with_cameras
-
-    import drivecore.store as store_mod
 
     log = with_cameras(straight_road_log(40), cams=("CAM_F0", "CAM_B0"))
     # blocks smaller than the test's images.bin, so the direct path writes several whole blocks
