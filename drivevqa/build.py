@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import contextlib
-import gc
 import logging
 import multiprocessing as mp
+import queue
+import threading
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict
 from pathlib import Path
@@ -287,53 +288,79 @@ def _released(pool: cf.ProcessPoolExecutor) -> Iterator[cf.ProcessPoolExecutor]:
     pool.shutdown(wait=False)
 
 
-@contextlib.contextmanager
-def _gc_paused() -> Iterator[None]:
-    """The cyclic garbage collector off while this process only waits for pool results: their
-    unpickling (the describe phase's candidates: ~100k new containers on the 24-log bench) made
-    it run ~80 young and ~7 middle generation collections, 20-40 ms of the parent's CPU, which on
-    a two-core machine is taken from the workers. Unpickled results hold no garbage cycles;
-    collection resumes (state restored) when the block exits."""
-    was = gc.isenabled()
-    gc.disable()
-    try:
-        yield
-    finally:
-        if was:
-            gc.enable()
-
-
-def _map(
-    fn: Callable[[Any], Any],
+def _map_shared(
+    remote: Callable[[Any], Any],
+    local: Callable[[int], Any],
     items: list[Any],
-    workers: int,
+    pool: cf.Executor,
+    n_remote: int,
     progress: Callable[[], None] | None,
-    pool: cf.Executor | None = None,
-    on_result: Callable[[Any], None] | None = None,
+    on_remote: Callable[[Any], None] | None = None,
 ) -> list[Any]:
-    """``fn`` over ``items`` (results in item order); ``on_result`` sees each result as it
-    arrives (completion order)."""
-    if workers <= 1 or len(items) <= 1:
-        out = []
-        for it in items:
-            out.append(fn(it))
-            if on_result:
-                on_result(out[-1])
-            if progress:
-                progress()
-        return out
+    """``remote(items[i])`` in the pool's ``n_remote`` workers and ``local(i)`` in this process,
+    each taking the next item as soon as it is free; results in item order.
+
+    With ``workers=N`` the caller is one of the N: the pool has N-1 worker processes. A fresh
+    worker pays for its own heap (every page faulted in, the forkserver's pages copied as they
+    are touched, torn down at the end): measured on the 24-log bench, a 2-worker build with two
+    pool workers caused ~44k page faults and ~0.7 s more CPU than a 1-worker build (~11k), so
+    two workers could not reach twice the speed of one; the caller's heap is already warm.
+    One thread per remote slot hands that worker its next item and waits for it (without the
+    GIL), so a worker never waits for this process to finish a local item. ``on_remote`` sees
+    each remote result, in this thread. The first error (local or remote) stops the hand-out;
+    items already running are waited for, then it is raised."""
     res: list[Any] = [None] * len(items)
-    with contextlib.ExitStack() as stack:
-        stack.enter_context(_gc_paused())
-        if pool is None:
-            pool = stack.enter_context(_pool(workers))
-        futs = {pool.submit(fn, it): i for i, it in enumerate(items)}
-        for f in cf.as_completed(futs):
-            res[futs[f]] = f.result()
-            if on_result:
-                on_result(res[futs[f]])
+    lock = threading.Lock()
+    stop = threading.Event()
+    nxt = [0]
+    done: queue.SimpleQueue[tuple[int, Any, BaseException | None]] = queue.SimpleQueue()
+
+    def take() -> int | None:
+        with lock:
+            if stop.is_set() or nxt[0] >= len(items):
+                return None
+            nxt[0] += 1
+            return nxt[0] - 1
+
+    def feed() -> None:
+        while (i := take()) is not None:
+            try:
+                done.put((i, pool.submit(remote, items[i]).result(), None))
+            except BaseException as e:  # raised by the caller's thread
+                stop.set()
+                done.put((i, None, e))
+                return
+
+    def drain() -> None:
+        while True:
+            try:
+                i, r, err = done.get_nowait()
+            except queue.Empty:
+                return
+            if err is not None:
+                raise err
+            res[i] = r
+            if on_remote:
+                on_remote(r)
             if progress:
                 progress()
+
+    feeders = [threading.Thread(target=feed, name=f"feed-{k}", daemon=True) for k in range(n_remote)]
+    for t in feeders:
+        t.start()
+    try:
+        while (i := take()) is not None:
+            res[i] = local(i)
+            if progress:
+                progress()
+            drain()
+    except BaseException:
+        stop.set()
+        raise
+    finally:
+        for t in feeders:
+            t.join()
+    drain()
     return res
 
 
@@ -383,10 +410,11 @@ def build(
 
     with Progress(disable=not progress, transient=False) as bar, contextlib.ExitStack() as stack:
         # one pool for both parallel phases
+        # this process is one of the workers (_map_shared): the pool has the others
         pool = None
-        if mapper is None and workers > 1 and len(readers) > 1:
-            n = min(workers, len(readers))
-            pool = stack.enter_context(_released(_pool(n)))
+        n_remote = min(workers, len(readers)) - 1
+        if mapper is None and n_remote > 0:
+            pool = stack.enter_context(_released(_pool(n_remote)))
         t1 = bar.add_task("drivevqa: describe", total=len(readers))
         p1 = [(str(r.folder), cfg) for r in readers]
         if mapper is not None:
@@ -397,7 +425,9 @@ def build(
                 cands.append(_phase1_here(r, cfg))
                 bar.advance(t1)
         else:
-            cands = _map(_phase1, p1, workers, lambda: bar.advance(t1), pool)
+            cands = _map_shared(
+                _phase1, lambda i: _phase1_here(readers[i], cfg), p1, pool, n_remote, lambda: bar.advance(t1)
+            )
         # a mapper reports a log that failed as None: it is left out, the rest goes on
         failed = {r.log_id for r, c in zip(readers, cands) if c is None}
         cands = [c for c in cands if c is not None]
@@ -435,9 +465,13 @@ def build(
             # a log's seal (the fsyncs of its image part and marker: waits for the disk) runs on
             # a thread of this process while the next log is written (here or in a worker)
             with writer.deferred_commits():
-                if workers <= 1:
-                    for rd, job in zip(todo, jobs):
-                        write_log_rows(writer, rd, job[5], cfg, prov, job[7])
+
+                def write_here(i: int) -> int:
+                    return write_log_rows(writer, todo[i], jobs[i][5], cfg, prov, jobs[i][7])
+
+                if pool is None:
+                    for i in range(len(todo)):
+                        write_here(i)
                         bar.advance(t3)
                 else:
 
@@ -445,7 +479,9 @@ def build(
                         for p in pending:
                             writer.seal_later(p)
 
-                    _map(_phase3_handed_over, jobs, workers, lambda: bar.advance(t3), pool, on_result=seal)
+                    _map_shared(
+                        _phase3_handed_over, write_here, jobs, pool, n_remote, lambda: bar.advance(t3), seal
+                    )
         if shared and any(not writer.has_log(r.log_id) for r in todo):
             # a mapper left failed logs out: a log that left its repeated images to one of them
             # is redone with the images it now has to store itself

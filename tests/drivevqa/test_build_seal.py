@@ -28,11 +28,62 @@ def _files(root: Path) -> dict[str, bytes]:
     return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
-def test_map_reports_each_result_as_it_arrives() -> None:
-    seen: list[Any] = []
+def test_shared_map_uses_this_process_and_the_pool_and_keeps_item_order() -> None:
+    import concurrent.futures as cf
+    import threading
+    import time
+
+    main = threading.get_ident()
+    where: dict[int, str] = {}
+
+    def remote(x: int) -> int:
+        time.sleep(0.002)
+        return x * 10
+
+    def local(i: int) -> int:
+        assert threading.get_ident() == main  # the caller's own thread
+        where[i] = "local"
+        time.sleep(0.002)
+        return items[i] * 10
+
+    items = list(range(40))
+    seen: list[int] = []
     ticks: list[int] = []
-    out = build_mod._map(lambda x: x * 2, [1, 2, 3], 1, lambda: ticks.append(1), on_result=seen.append)
-    assert out == [2, 4, 6] and seen == [2, 4, 6] and len(ticks) == 3
+    with cf.ThreadPoolExecutor(2) as pool:
+        out = build_mod._map_shared(remote, local, items, pool, 2, lambda: ticks.append(1), seen.append)
+    assert out == [x * 10 for x in items] and len(ticks) == len(items)
+    # every item done once, by one side: on_remote saw exactly the remote ones
+    assert sorted(seen + [out[i] for i in where]) == out
+    assert where and seen  # both sides took items
+
+
+def test_shared_map_raises_the_first_error_and_stops_handing_out() -> None:
+    import concurrent.futures as cf
+    import time
+
+    items = list(range(50))
+    ran: list[int] = []
+
+    def remote(x: int) -> int:
+        ran.append(x)
+        if x == 3:
+            raise ZeroDivisionError("remote")
+        return x
+
+    def slow_local(i: int) -> int:
+        ran.append(items[i])
+        time.sleep(0.01)
+        return items[i]
+
+    with cf.ThreadPoolExecutor(1) as pool, pytest.raises(ZeroDivisionError, match="remote"):
+        build_mod._map_shared(remote, slow_local, items, pool, 1, None)
+    assert len(ran) < len(items)  # the rest was not handed out
+
+    def local(i: int) -> int:
+        raise KeyError("local")
+
+    with cf.ThreadPoolExecutor(1) as pool, pytest.raises(KeyError, match="local"):
+        build_mod._map_shared(lambda x: x, local, items, pool, 1, None)
 
 
 def test_handed_over_phase3_gives_the_bytes_of_a_plain_build(
@@ -41,74 +92,36 @@ def test_handed_over_phase3_gives_the_bytes_of_a_plain_build(
     cfg = DriveVQAConfig(stride_s=1.0)
     build([store], tmp_path / "ref", cfg, progress=False)
 
-    # the pool path run in this process: every log's phase 3 through _phase3_handed_over, its
-    # seal by the parent's writer, as build does with workers > 1
+    # the pool path run with threads for processes: the pool's logs through
+    # _phase3_handed_over, sealed by the parent's writer; this process writes the others itself
+    import concurrent.futures as cf
+
     handed: list[list[dict[str, Any]]] = []
     sealed: list[str] = []
-    real_map = build_mod._map
+    real_handed = build_mod._phase3_handed_over
     real_seal = DatasetWriter.seal_log
 
-    def fake_map(
-        fn: Any, items: list[Any], workers: int, progress: Any, pool: Any = None, on_result: Any = None
-    ):
-        if fn is build_mod._phase3_handed_over:
-            assert on_result is not None
-            out = []
-            for it in items:
-                res = fn(it)
-                handed.append(res)
-                # nothing of the log exists until the parent seals it
-                w = build_mod._writer(Path(it[0]), it[2], it[3], it[4])
-                for p in res:
-                    assert not w.has_log(p["marker"]["log_id"])
-                on_result(res)
-                out.append(res)
-            return out
-        return real_map(fn, items, 1, progress, None, on_result)
+    def spy_handed(args: Any) -> list[dict[str, Any]]:
+        res = real_handed(args)
+        handed.append(res)
+        w = build_mod._writer(Path(args[0]), args[2], args[3], args[4])
+        for p in res:  # nothing of the log exists until the parent seals it
+            assert not w.has_log(p["marker"]["log_id"])
+        return res
 
     def spy_seal(self: DatasetWriter, pending: Any) -> None:
         sealed.append(pending["marker"]["log_id"])
         real_seal(self, pending)
 
-    monkeypatch.setattr(build_mod, "_map", fake_map)
+    monkeypatch.setattr(build_mod, "_phase3_handed_over", spy_handed)
     monkeypatch.setattr(DatasetWriter, "seal_log", spy_seal)
-    # two workers asked for, the pool itself replaced by fake_map (no processes started)
-    monkeypatch.setattr(build_mod, "_pool", lambda n: _NoPool())
-    build([store], tmp_path / "handed", cfg, progress=False, workers=2)
-    n_logs = len(open_logs(store))
-    assert len(handed) == n_logs and sorted(sealed) == sorted(r.log_id for r in open_logs(store))
+    monkeypatch.setattr(build_mod, "_pool", lambda n: cf.ThreadPoolExecutor(n))
+    build([store], tmp_path / "handed", cfg, progress=False, workers=3)
+    ids = sorted(r.log_id for r in open_logs(store))
+    assert sorted(sealed) == ids  # every log sealed once, whoever wrote it
+    # one seal per log the pool wrote (its threads start taking logs before this process does)
+    assert handed and all(len(h) == 1 for h in handed) and len(handed) <= len(ids)
     a, b = _files(tmp_path / "ref"), _files(tmp_path / "handed")
     assert a.keys() == b.keys()
     for k in a:
         assert a[k] == b[k], k
-
-
-class _NoPool:
-    def shutdown(self, wait: bool = True, cancel_futures: bool = False) -> None:
-        pass
-
-
-def test_pool_results_are_collected_with_the_gc_paused_and_it_is_restored() -> None:
-    import concurrent.futures as cf
-    import gc
-
-    seen: list[bool] = []
-
-    def fn(x: int) -> int:
-        seen.append(gc.isenabled())  # a thread of the same process: sees the process's state
-        return x + 1
-
-    assert gc.isenabled()
-    with cf.ThreadPoolExecutor(2) as pool:
-        out = build_mod._map(fn, [1, 2, 3], 2, None, pool)
-    assert out == [2, 3, 4] and seen == [False] * 3 and gc.isenabled()
-    gc.disable()
-    try:
-        with cf.ThreadPoolExecutor(2) as pool, pytest.raises(ZeroDivisionError):
-            build_mod._map(lambda x: 1 // 0, [1, 2], 2, None, pool)
-        assert not gc.isenabled()  # a caller's disabled collector stays disabled
-    finally:
-        gc.enable()
-    with cf.ThreadPoolExecutor(2) as pool, pytest.raises(ZeroDivisionError):
-        build_mod._map(lambda x: 1 // 0, [1, 2], 2, None, pool)
-    assert gc.isenabled()  # restored after an error too
