@@ -30,6 +30,21 @@ def _add(w: Any, i: int) -> None:
     w.add_log(f"log-{i:03d}", rows, images)
 
 
+def _crash_on_third_shard(monkeypatch: pytest.MonkeyPatch, message: str) -> Any:
+    """Make the merge's third shard write raise ``message``; returns the real shard writer."""
+    real_shard = wmod._write_shard
+    n = {"shards": 0}
+
+    def failing(*a: Any, **k: Any) -> Any:
+        n["shards"] += 1
+        if n["shards"] == 3:
+            raise RuntimeError(message)
+        return real_shard(*a, **k)
+
+    monkeypatch.setattr(wmod, "_write_shard", failing)
+    return real_shard
+
+
 def test_deferred_commits_give_the_same_bytes(tmp_path: Path, reference: dict[str, bytes]) -> None:
     w = make_writer(tmp_path / "ds")
     with w.deferred_commits():
@@ -134,17 +149,8 @@ def test_merge_cache_files_are_not_fsynced_and_torn_ones_are_redone(
         synced.append(os.readlink(f"/proc/self/fd/{fd}") if os.path.isdir("/proc/self/fd") else "?")
         real_fsync(fd)
 
-    real_shard = wmod._write_shard
-    n = {"shards": 0}
-
-    def shard(*a: Any, **k: Any) -> Any:
-        n["shards"] += 1
-        if n["shards"] == 3:
-            raise RuntimeError("crash in the merge")
-        return real_shard(*a, **k)
-
     monkeypatch.setattr(aio.os, "fsync", fsync)
-    monkeypatch.setattr(wmod, "_write_shard", shard)
+    real_shard = _crash_on_third_shard(monkeypatch, "crash in the merge")
     with pytest.raises(RuntimeError, match="crash in the merge"):
         w.finalize()
     done = sorted((out / ".parts" / "done").glob("*.json"))
@@ -167,16 +173,7 @@ def test_torn_done_record_of_the_same_plan_rewrites_only_that_shard(
     w = make_writer(out)
     for i in range(8):
         _add(w, i)
-    real_shard = wmod._write_shard
-    n = {"shards": 0}
-
-    def failing(*a: Any, **k: Any) -> Any:
-        n["shards"] += 1
-        if n["shards"] == 3:
-            raise RuntimeError("crash")
-        return real_shard(*a, **k)
-
-    monkeypatch.setattr(wmod, "_write_shard", failing)
+    real_shard = _crash_on_third_shard(monkeypatch, "crash")
     with pytest.raises(RuntimeError):
         w.finalize()
     done = sorted((out / ".parts" / "done").glob("*.json"))
