@@ -100,14 +100,6 @@ def _flat(poly: np.ndarray | None) -> list[float] | None:
     return None if poly is None else np.asarray(poly, np.float64).reshape(-1).tolist()
 
 
-def _unflat(vals: list[float] | None) -> np.ndarray | None:
-    return None if vals is None else np.asarray(vals, np.float64).reshape(-1, 2)
-
-
-def _unflat_req(vals: list[float] | None) -> np.ndarray:
-    return np.zeros((0, 2)) if vals is None else np.asarray(vals, np.float64).reshape(-1, 2)
-
-
 _LANE_POLYLINES = ("centerline", "left_boundary", "right_boundary")  # read by polyline_column
 
 

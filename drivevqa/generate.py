@@ -139,13 +139,10 @@ def sample_times_for(reader: Any, cfg: DriveVQAConfig) -> list[int]:
     return sorted(times)
 
 
-def _tags_near(reader: Any, t_ns: int, window_ns: int = 500_000_000) -> list[str]:
-    return sorted({g.type for g in reader.tags if abs(int(g.t_ns) - t_ns) <= window_ns})
-
-
 def _tags_near_many(reader: Any, times: Sequence[int], window_ns: int = 500_000_000) -> list[list[str]]:
-    """``[_tags_near(reader, t, window_ns) for t in times]``, with the log's tags sorted by time
-    once and each time's window found by two binary searches (not a scan of every tag)."""
+    """Per time in ``times``: the sorted, distinct types of the log's tags within ``window_ns``
+    of it (inclusive), with the tags sorted by time once and each time's window found by two
+    binary searches (not a scan of every tag)."""
     tags = sorted(((int(g.t_ns), g.type) for g in reader.tags), key=lambda g: g[0])
     if not tags:
         return [[] for _ in times]
@@ -225,7 +222,7 @@ def log_candidates(reader: Any, cfg: DriveVQAConfig, templates: TemplateSet | No
         tasks = sorted(by_task)
         order = rng.permutation(len(tasks))
         chosen = [tasks[i] for i in order[: cfg.tasks_per_sample]]
-        tags = tags_at[k]  # = _tags_near(reader, t)
+        tags = tags_at[k]
         # the fields read the description only: the same for every task of the sample (the
         # context once, the others as the templates first ask for them)
         fields = _Fields(d.text)

@@ -30,6 +30,15 @@ def _add(w: Any, i: int) -> None:
     w.add_log(f"log-{i:03d}", rows, images)
 
 
+def _eight_logs(tmp_path: Path) -> tuple[Path, Any]:
+    """A dataset folder with the eight toy logs committed (and sealed), and its writer."""
+    out = tmp_path / "ds"
+    w = make_writer(out)
+    for i in range(8):
+        _add(w, i)
+    return out, w
+
+
 def _crash_on_third_shard(monkeypatch: pytest.MonkeyPatch, message: str) -> Any:
     """Make the merge's third shard write raise ``message``; returns the real shard writer."""
     real_shard = wmod._write_shard
@@ -138,10 +147,7 @@ def test_a_seal_under_a_foreign_key_is_refused(tmp_path: Path) -> None:
 def test_merge_cache_files_are_not_fsynced_and_torn_ones_are_redone(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, reference: dict[str, bytes]
 ) -> None:
-    out = tmp_path / "ds"
-    w = make_writer(out)
-    for i in range(8):
-        _add(w, i)
+    out, w = _eight_logs(tmp_path)
     synced: list[str] = []
     real_fsync = os.fsync
 
@@ -169,10 +175,7 @@ def test_merge_cache_files_are_not_fsynced_and_torn_ones_are_redone(
 def test_torn_done_record_of_the_same_plan_rewrites_only_that_shard(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, reference: dict[str, bytes]
 ) -> None:
-    out = tmp_path / "ds"
-    w = make_writer(out)
-    for i in range(8):
-        _add(w, i)
+    out, w = _eight_logs(tmp_path)
     real_shard = _crash_on_third_shard(monkeypatch, "crash")
     with pytest.raises(RuntimeError):
         w.finalize()
@@ -195,10 +198,7 @@ def test_torn_done_record_of_the_same_plan_rewrites_only_that_shard(
 def test_merge_reads_each_rows_part_once_when_they_fit(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, reference: dict[str, bytes], cache_bytes: int
 ) -> None:
-    out = tmp_path / "ds"
-    w = make_writer(out)
-    for i in range(8):
-        _add(w, i)
+    out, w = _eight_logs(tmp_path)
     reads: list[str] = []
     real = wmod.read_small_parquet
 

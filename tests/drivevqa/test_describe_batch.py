@@ -17,10 +17,15 @@ import drivevqa.generate as generate_mod
 from drivecore.behavior import ego_state_now
 from drivecore.schema import ScenarioTag
 from drivecore.store import SceneStore
-from drivevqa.generate import _tags_near, _tags_near_many, log_candidates
+from drivevqa.generate import _tags_near_many, log_candidates
 from tests.drivecore.test_behavior_batch import _distances_plain
 from tests.drivevqa.helpers import store_of
 from tests.drivevqa.test_describe_shared import _CONFIGS, _facts, _logs
+
+
+def _tags_near(reader: Any, t_ns: int, window_ns: int = 500_000_000) -> list[str]:
+    """The per-sample scan _tags_near_many replaced: every tag of the log per sample time."""
+    return sorted({g.type for g in reader.tags if abs(int(g.t_ns) - t_ns) <= window_ns})
 
 
 class _Tags:
