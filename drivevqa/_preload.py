@@ -1,8 +1,8 @@
 """Imported once by the build pool's forkserver, so that every forked worker starts warm.
 
 Without it each worker pays, on its first log, for the lazy imports of the first parquet read
-(``pyarrow.dataset``), of the seeded RNGs (``numpy.random``) and for parsing the default
-templates (tens of ms per worker and build: a noticeable share of a small build). Importing
+(``pyarrow.dataset``), of the seeded RNGs (``numpy.random``), of ``numpy.ma`` (which the first
+``np.unique`` imports: ~10 ms) and for parsing the default templates (tens of ms per worker and build: a noticeable share of a small build). Importing
 has no other effect: the template cache is keyed by the file's path and content. The objects
 created so far are then frozen out of the garbage collector (``gc.freeze``): the forked workers
 neither rescan them in every collection nor copy their pages by touching them.
@@ -27,6 +27,7 @@ from drivevqa._allocators import use_short_lived_allocators
 
 use_short_lived_allocators()  # before numpy and pyarrow are imported
 
+import numpy.ma  # noqa: E402, F401
 import numpy.random  # noqa: E402, F401
 import pyarrow.dataset  # noqa: E402, F401
 import pyarrow.parquet  # noqa: E402, F401

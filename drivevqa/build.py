@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import collections
 import concurrent.futures as cf
 import contextlib
 import logging
 import multiprocessing as mp
 import queue
+import sys
 import threading
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict
@@ -288,6 +290,22 @@ def _released(pool: cf.ProcessPoolExecutor) -> Iterator[cf.ProcessPoolExecutor]:
     pool.shutdown(wait=False)
 
 
+@contextlib.contextmanager
+def _prompt_hand_overs(interval_s: float = 0.0005) -> Iterator[None]:
+    """The interpreter's GIL switch interval lowered (from 5 ms) while this process shares the
+    work with pool workers: the threads that pass results and the next items to and from the
+    workers wait for the GIL while this process works on a local item, and each hand-over left
+    a worker idle for up to one interval, several times per log. Measured on the 24-log bench,
+    the worker's idle time between describe items roughly halved. Restored on exit; the
+    interval only changes how soon a waiting thread gets the GIL, never a result."""
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(min(old, interval_s))
+    try:
+        yield
+    finally:
+        sys.setswitchinterval(old)
+
+
 def _map_shared(
     remote: Callable[[Any], Any],
     local: Callable[[int], Any],
@@ -296,6 +314,8 @@ def _map_shared(
     n_remote: int,
     progress: Callable[[], None] | None,
     on_remote: Callable[[Any], None] | None = None,
+    order: Sequence[int] | None = None,
+    ahead: int = 2,
 ) -> list[Any]:
     """``remote(items[i])`` in the pool's ``n_remote`` workers and ``local(i)`` in this process,
     each taking the next item as soon as it is free; results in item order.
@@ -305,11 +325,23 @@ def _map_shared(
     are touched, torn down at the end): measured on the 24-log bench, a 2-worker build with two
     pool workers caused ~44k page faults and ~0.7 s more CPU than a 1-worker build (~11k), so
     two workers could not reach twice the speed of one; the caller's heap is already warm.
-    One thread per remote slot hands that worker its next item and waits for it (without the
-    GIL), so a worker never waits for this process to finish a local item. ``on_remote`` sees
-    each remote result, in this thread. The first error (local or remote) stops the hand-out;
-    items already running are waited for, then it is raised."""
+
+    One thread per remote slot keeps ``ahead`` items queued at its worker (one near the end) and
+    waits for them (without the GIL). Why more than one: the result and the next hand-out pass through this
+    process's threads, which wait for the GIL while this process works on a local item (up to
+    the interpreter's 5 ms switch interval per hand-over, several per item); with one item
+    queued, a worker sat idle ~10-15 ms between logs (~0.2 s of a 1.5 s bench build). With the
+    next item already queued, it starts it as soon as it is done.
+
+    ``order``: the hand-out order (a permutation of the item indices, costliest first, so the
+    last items taken, which decide when both sides are done, are the short ones); item order
+    by default. ``on_remote`` sees each remote result, in this thread. The first error (local
+    or remote) stops the hand-out; items already running or queued at a worker are waited for,
+    then it is raised."""
     res: list[Any] = [None] * len(items)
+    seq = list(range(len(items))) if order is None else list(order)
+    if sorted(seq) != list(range(len(items))):
+        raise ValueError("order must be a permutation of the item indices")
     lock = threading.Lock()
     stop = threading.Event()
     nxt = [0]
@@ -317,19 +349,35 @@ def _map_shared(
 
     def take() -> int | None:
         with lock:
-            if stop.is_set() or nxt[0] >= len(items):
+            if stop.is_set() or nxt[0] >= len(seq):
                 return None
             nxt[0] += 1
-            return nxt[0] - 1
+            return seq[nxt[0] - 1]
+
+    def depth() -> int:
+        # near the end one item per worker: a worker's queued item may be the last one left,
+        # and this process would wait for it instead of taking it itself
+        with lock:
+            return ahead if len(seq) - nxt[0] >= 2 * (n_remote + 1) else 1
 
     def feed() -> None:
-        while (i := take()) is not None:
-            try:
-                done.put((i, pool.submit(remote, items[i]).result(), None))
-            except BaseException as e:  # raised by the caller's thread
-                stop.set()
-                done.put((i, None, e))
-                return
+        queued: collections.deque[tuple[int, cf.Future[Any]]] = collections.deque()
+        i: int | None = None
+        try:
+            while True:
+                while len(queued) < depth() and (i := take()) is not None:
+                    queued.append((i, pool.submit(remote, items[i])))
+                if not queued:
+                    return
+                i, fut = queued.popleft()
+                done.put((i, fut.result(), None))
+        except BaseException as e:  # raised by the caller's thread
+            stop.set()
+            done.put((-1 if i is None else i, None, e))
+            for _, f in queued:  # already handed to a worker: waited for, results dropped
+                if not f.cancel():
+                    with contextlib.suppress(BaseException):
+                        f.result()
 
     def drain() -> None:
         while True:
@@ -362,6 +410,19 @@ def _map_shared(
             t.join()
     drain()
     return res
+
+
+def _costliest_first(costs: Sequence[float]) -> list[int]:
+    """Item indices by decreasing cost (ties in item order): the hand-out order of
+    :func:`_map_shared`, so the shortest items come last and the two sides finish together."""
+    return sorted(range(len(costs)), key=lambda i: -costs[i])
+
+
+def _describe_cost(reader: LogReader) -> float:
+    """A log's describe cost, roughly: the bytes of the tables it grows with (the ego track sets
+    the sample times, the agents the lead-vehicle and scene queries), from the store manifest."""
+    files = reader.manifest.get("files", {})
+    return float(sum(files.get(f, {}).get("bytes", 0) for f in ("ego.parquet", "agents.parquet")))
 
 
 @frozen_heap()  # the caller's heap out of the collector's sweeps during the build
@@ -415,6 +476,7 @@ def build(
         n_remote = min(workers, len(readers)) - 1
         if mapper is None and n_remote > 0:
             pool = stack.enter_context(_released(_pool(n_remote)))
+            stack.enter_context(_prompt_hand_overs())
         t1 = bar.add_task("drivevqa: describe", total=len(readers))
         p1 = [(str(r.folder), cfg) for r in readers]
         if mapper is not None:
@@ -426,7 +488,13 @@ def build(
                 bar.advance(t1)
         else:
             cands = _map_shared(
-                _phase1, lambda i: _phase1_here(readers[i], cfg), p1, pool, n_remote, lambda: bar.advance(t1)
+                _phase1,
+                lambda i: _phase1_here(readers[i], cfg),
+                p1,
+                pool,
+                n_remote,
+                lambda: bar.advance(t1),
+                order=_costliest_first([_describe_cost(r) for r in readers]),
             )
         # a mapper reports a log that failed as None: it is left out, the rest goes on
         failed = {r.log_id for r, c in zip(readers, cands) if c is None}
@@ -480,7 +548,14 @@ def build(
                             writer.seal_later(p)
 
                     _map_shared(
-                        _phase3_handed_over, write_here, jobs, pool, n_remote, lambda: bar.advance(t3), seal
+                        _phase3_handed_over,
+                        write_here,
+                        jobs,
+                        pool,
+                        n_remote,
+                        lambda: bar.advance(t3),
+                        seal,
+                        order=_costliest_first([len(j[5]) for j in jobs]),
                     )
         if shared and any(not writer.has_log(r.log_id) for r in todo):
             # a mapper left failed logs out: a log that left its repeated images to one of them

@@ -744,6 +744,10 @@ class DatasetWriter:
         self._seal_to: Callable[[dict[str, Any]], None] | None = None
         self._sealer: tuple[cf.ThreadPoolExecutor, list[cf.Future[None]]] | None = None
         self._part_cache: dict[str, pa.Table] = {}  # finalize's rows parts, key -> table
+        # the rows parts this writer committed, kept for finalize (key -> (file bytes, table)):
+        # the merge then reads only the parts other processes wrote
+        self._committed_rows: dict[str, tuple[int, pa.Table]] = {}
+        self._committed_rows_nbytes = 0
         self._open(overwrite)
 
     # ------------------------------------------------------------------ folder state
@@ -842,6 +846,9 @@ class DatasetWriter:
                 self.root / MANIFEST, f"dataset is complete; cannot drop log {log_id!r}"
             )
         key = self._key(log_id)
+        old = self._committed_rows.pop(key, None)
+        if old is not None:
+            self._committed_rows_nbytes -= old[1].nbytes
         for name in (f"{key}.json", f"{key}.rows.parquet", f"{key}.images.parquet"):
             with contextlib.suppress(FileNotFoundError):
                 (self._logs_dir / name).unlink()
@@ -925,6 +932,7 @@ class DatasetWriter:
         key = self._key(log_id)
         rows_data = _table_bytes(table, **_PART_KW)
         _write_rows_part(self._logs_dir / f"{key}.rows.parquet", rows_data)
+        self._keep_committed_rows(key, rows_data, table)
         files = {"rows": {"bytes": rows_data.size}}
         images_tmp = None
         if ims:
@@ -951,6 +959,21 @@ class DatasetWriter:
             self.seal_log(pending)
         else:
             self._seal_to(pending)
+
+    def _keep_committed_rows(self, key: str, data: pa.Buffer, table: pa.Table) -> None:
+        """Keep a committed rows part's table for finalize, within the same memory bound as
+        finalize's own part cache (past it, finalize reads the parts from disk as before). Kept
+        in the schema a read of the part's bytes gives (``data``: the file), which is not always
+        the written one (a list's child field reads back as ``element``), so the merge writes
+        the same shards from it as from the file."""
+        old = self._committed_rows.pop(key, None)
+        if old is not None:
+            self._committed_rows_nbytes -= old[1].nbytes
+        if self._committed_rows_nbytes + table.nbytes <= _PART_CACHE_BYTES:
+            read_as = pq.read_schema(pa.BufferReader(data))
+            held = table if table.schema.equals(read_as, check_metadata=True) else table.cast(read_as)
+            self._committed_rows[key] = (data.size, held)
+            self._committed_rows_nbytes += held.nbytes
 
     def seal_log(self, pending: Mapping[str, Any]) -> None:
         """Complete a committed log: its image part fsynced and renamed into place, then its
@@ -1117,8 +1140,11 @@ class DatasetWriter:
         parts: dict[str, pa.Table] = {}
         for key in sorted(markers, key=lambda k: markers[k]["log_id"]):
             path = self._logs_dir / f"{key}.rows.parquet"
+            held = self._committed_rows.get(key)
+            if held is not None and held[0] != int(markers[key]["files"]["rows"]["bytes"]):
+                held = None  # not the part on disk (written again elsewhere): read it
             if keep:
-                t = parts[key] = read_small_parquet(path)
+                t = parts[key] = held[1] if held is not None else read_small_parquet(path)
                 ids = t.column(SAMPLE_ID)
             else:
                 ids = read_small_parquet(path, columns=[SAMPLE_ID]).column(0)
@@ -1164,12 +1190,13 @@ class DatasetWriter:
         for d in (self.root, self.root / IMAGES_DIR, self._logs_dir, self.parts):
             clean_temp_files(d)  # torn writes of a killed run (finalize runs after all workers)
 
-        records: list[dict[str, Any]] = []
         try:
-            for entry in plan["samples"]:
-                records.append(self._ensure_shard(entry, done_dir, markers, images=False))
+            records = _map_threads(
+                lambda e: self._ensure_shard(e, done_dir, markers, images=False), plan["samples"]
+            )
         finally:
             self._part_cache = {}
+            self._committed_rows, self._committed_rows_nbytes = {}, 0
         image_records = [self._ensure_shard(e, done_dir, markers, images=True) for e in plan["images"]]
 
         # Canonical key order, as it will read back from disk, so the card renders the same
@@ -1302,6 +1329,47 @@ class DatasetWriter:
             },
             "card": merged_card,
         }
+
+
+def _map_threads(fn: Callable[[Any], Any], items: Sequence[Any], threads: int = 2) -> list[Any]:
+    """``[fn(x) for x in items]`` on up to ``threads`` threads, each taking the next item when
+    it is free; results in item order. The first error stops the hand-out and is raised once
+    the items already started are done (no thread still writes after it). The merge's shard
+    writes: Arrow encodes and the disk writes and fsyncs with the GIL released, so two shards
+    written at once take about the time of one where the machine has a second core."""
+    n = min(threads, len(items))
+    if n < 2:
+        return [fn(x) for x in items]
+    out: list[Any] = [None] * len(items)
+    errors: list[BaseException] = []
+    lock = threading.Lock()
+    nxt = [0]
+
+    def run() -> None:
+        while True:
+            with lock:
+                if errors or nxt[0] >= len(items):
+                    return
+                i = nxt[0]
+                nxt[0] += 1
+            try:
+                out[i] = fn(items[i])
+            except BaseException as e:  # raised in the caller's thread
+                with lock:
+                    errors.append(e)
+                return
+
+    workers = [threading.Thread(target=run, name=f"merge-shard-{k}", daemon=True) for k in range(n - 1)]
+    for t in workers:
+        t.start()
+    try:
+        run()  # this thread is one of them
+    finally:
+        for t in workers:
+            t.join()
+    if errors:
+        raise errors[0]
+    return out
 
 
 def _image_camera_counts(

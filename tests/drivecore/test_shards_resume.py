@@ -39,7 +39,8 @@ SCRIPT = textwrap.dedent(
             orig_json(path, obj)
         wmod.atomic_write_json = marker
     elif mode == "merge":
-        # die in the merge, after two sample shards are complete
+        # die in the merge, when the third sample shard starts (two are written at once, so one
+        # or both of the first two are complete)
         orig_shard = wmod._write_shard
         def shard(*a, **k):
             calls["n"] += 1
@@ -100,8 +101,12 @@ def test_kill9_mid_merge_keeps_complete_shards(
     out = tmp_path / "ds"
     _run(script, out, "merge", expect=-9)
     assert not (out / "manifest.json").exists()
-    done = sorted(out.glob("*.parquet"))
-    assert len(done) == 2
+    # complete: the shards whose done record was written (a shard renamed into place just
+    # before the kill, without its record, is written again, with the same bytes)
+    done = [
+        p for p in sorted(out.glob("*.parquet")) if (out / ".parts" / "done" / f"{p.name}.json").is_file()
+    ]
+    assert 1 <= len(done) <= 2
     inodes = {p.name: p.stat().st_ino for p in done}
     _run(script, out, "none", expect=0)
     assert {p.name: (out / p.name).stat().st_ino for p in done} == inodes  # kept, not rewritten

@@ -209,6 +209,7 @@ def test_merge_reads_each_rows_part_once_when_they_fit(
 
     monkeypatch.setattr(wmod, "read_small_parquet", spy)
     monkeypatch.setattr(wmod, "_PART_CACHE_BYTES", cache_bytes)
+    w = make_writer(out)  # a writer that committed none of the parts (e.g. after pool workers)
     w.finalize()
     assert files_of(out) == reference
     if cache_bytes:

@@ -86,6 +86,90 @@ def test_shared_map_raises_the_first_error_and_stops_handing_out() -> None:
         build_mod._map_shared(lambda x: x, local, items, pool, 1, None)
 
 
+def test_shared_map_keeps_items_queued_at_the_workers_and_hands_out_in_the_given_order() -> None:
+    import concurrent.futures as cf
+    import threading
+    import time
+
+    items = list(range(30))
+    order = build_mod._costliest_first([float(x % 7) for x in items])
+    assert order[:5] == [6, 13, 20, 27, 5]  # costliest first, ties in item order
+    lock = threading.Lock()
+    submitted: list[int] = []
+    outstanding = [0, 0]  # now, most at once
+
+    class CountingPool:
+        """Counts the items handed to the pool and not yet finished."""
+
+        def __init__(self, pool: cf.Executor) -> None:
+            self.pool = pool
+
+        def submit(self, fn: Any, x: int) -> cf.Future[int]:
+            with lock:
+                submitted.append(x)
+                outstanding[0] += 1
+                outstanding[1] = max(outstanding[1], outstanding[0])
+            fut = self.pool.submit(fn, x)
+
+            def finished(_: Any) -> None:
+                with lock:
+                    outstanding[0] -= 1
+
+            fut.add_done_callback(finished)
+            return fut
+
+    def remote(x: int) -> int:
+        time.sleep(0.003)
+        return x + 100
+
+    taken_here: list[int] = []
+
+    def local(i: int) -> int:
+        taken_here.append(i)
+        time.sleep(0.005)
+        return items[i] + 100
+
+    with cf.ThreadPoolExecutor(1) as pool:
+        out = build_mod._map_shared(remote, local, items, CountingPool(pool), 1, None, order=order, ahead=2)
+    assert out == [x + 100 for x in items]
+    assert outstanding[1] == 2  # the next item was always waiting at the worker, never more
+    # both sides took items in the hand-out order
+    rank = {i: k for k, i in enumerate(order)}
+    for taken in (submitted, taken_here):
+        assert [rank[i] for i in taken] == sorted(rank[i] for i in taken)
+    with cf.ThreadPoolExecutor(1) as pool, pytest.raises(ValueError, match="permutation"):
+        build_mod._map_shared(remote, local, items, pool, 1, None, order=[0, 0, 1])
+
+
+def test_shared_map_error_waits_for_the_items_queued_at_the_worker() -> None:
+    import concurrent.futures as cf
+    import threading
+    import time
+
+    running = [0]
+    lock = threading.Lock()
+
+    def remote(x: int) -> int:
+        with lock:
+            running[0] += 1
+        try:
+            time.sleep(0.01)
+            if x == 2:
+                raise OSError("remote failed")
+            return x
+        finally:
+            with lock:
+                running[0] -= 1
+
+    def local(i: int) -> int:
+        time.sleep(0.03)
+        return i
+
+    with cf.ThreadPoolExecutor(2) as pool, pytest.raises(OSError, match="remote failed"):
+        build_mod._map_shared(remote, local, list(range(20)), pool, 1, None, ahead=3)
+    assert running[0] == 0  # nothing handed to the pool is still running once it has raised
+
+
 def test_handed_over_phase3_gives_the_bytes_of_a_plain_build(
     store: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
