@@ -748,6 +748,7 @@ class DatasetWriter:
         # the merge then reads only the parts other processes wrote
         self._committed_rows: dict[str, tuple[int, pa.Table]] = {}
         self._committed_rows_nbytes = 0
+        self._keep_rows = True  # False while commits are handed over: this writer never merges them
         self._open(overwrite)
 
     # ------------------------------------------------------------------ folder state
@@ -969,7 +970,7 @@ class DatasetWriter:
         old = self._committed_rows.pop(key, None)
         if old is not None:
             self._committed_rows_nbytes -= old[1].nbytes
-        if self._committed_rows_nbytes + table.nbytes <= _PART_CACHE_BYTES:
+        if self._keep_rows and self._committed_rows_nbytes + table.nbytes <= _PART_CACHE_BYTES:
             read_as = pq.read_schema(pa.BufferReader(data))
             held = table if table.schema.equals(read_as, check_metadata=True) else table.cast(read_as)
             self._committed_rows[key] = (data.size, held)
@@ -1047,12 +1048,13 @@ class DatasetWriter:
         :meth:`seal_log` or :meth:`seal_later` (a pool worker returns them to its parent, whose
         thread waits for the disk while the worker writes its next log)."""
         out: list[dict[str, Any]] = []
-        prev = self._seal_to
+        prev, prev_keep = self._seal_to, self._keep_rows
         self._seal_to = out.append
+        self._keep_rows = False  # the rows parts are merged by the writer they are handed to
         try:
             yield out
         finally:
-            self._seal_to = prev
+            self._seal_to, self._keep_rows = prev, prev_keep
 
     # ------------------------------------------------------------------ phase 2: merge
     def _markers(self) -> dict[str, dict[str, Any]]:

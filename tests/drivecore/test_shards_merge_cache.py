@@ -57,6 +57,17 @@ def test_merge_from_held_parts_gives_the_bytes_of_a_merge_from_disk(
     assert a == b and sum(1 for k in a if k.endswith(".parquet") and "/" not in k) >= 3  # several shards
 
 
+def test_handed_over_commits_hold_no_rows(tmp_path: Path) -> None:
+    w = make_writer(tmp_path / "ds")
+    with w.handed_over_commits() as pending:
+        images, rows = log_content(0)
+        w.add_log("log-000", rows, images)
+    assert len(pending) == 1 and w._committed_rows == {}  # its parent merges this log
+    images, rows = log_content(1)
+    w.add_log("log-001", rows, images)
+    assert list(w._committed_rows) == [w._key("log-001")]
+
+
 def test_a_held_part_rewritten_elsewhere_or_discarded_is_not_used(tmp_path: Path) -> None:
     w = _write_logs(tmp_path / "ds", range(4), writer_per_log=False)
     key = w._key("log-002")
