@@ -63,10 +63,12 @@ def test_shared_map_raises_the_first_error_and_stops_handing_out() -> None:
 
     items = list(range(50))
     ran: list[int] = []
+    remote_calls: list[int] = []
 
     def remote(x: int) -> int:
         ran.append(x)
-        if x == 3:
+        remote_calls.append(x)
+        if len(remote_calls) == 3:  # the pool's third item, whichever it is (not timing-bound)
             raise ZeroDivisionError("remote")
         return x
 
@@ -147,14 +149,17 @@ def test_shared_map_error_waits_for_the_items_queued_at_the_worker() -> None:
     import time
 
     running = [0]
+    calls = [0]
     lock = threading.Lock()
 
     def remote(x: int) -> int:
         with lock:
             running[0] += 1
+            calls[0] += 1
+            fail = calls[0] == 2  # the pool's second item, whichever it is
         try:
             time.sleep(0.01)
-            if x == 2:
+            if fail:
                 raise OSError("remote failed")
             return x
         finally:
