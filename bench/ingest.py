@@ -156,7 +156,13 @@ def median_wall_cpu(fns: dict[str, Any], repeats: int) -> dict[str, tuple[float,
 
 
 def ingest(src: str, path: Path, store_dir: Path) -> None:
-    """One ingest into a fresh store folder (old ones are removed outside the timed call)."""
+    """One ingest into a fresh store folder (old ones are removed outside the timed call), as
+    the first file of a process: the decoders ingest keeps for the process's later files are
+    dropped first, since the bare read builds its decoders for every file too (kept, they
+    made the MCAP ingest ~2-3 ms cheaper from the second round on)."""
+    from drivecore.ingest.mcap_source import clear_decoder_caches
+
+    clear_decoder_caches()
     _RUN[0] += 1
     create_source(src).ingest(
         path, SceneStore(store_dir.with_name(f"{store_dir.name}-{_RUN[0]}")), IngestOptions()

@@ -36,6 +36,7 @@ from drivecore.ingest.ros_common import (
     LogAssembler,
     dispatch,
     handler_for,
+    malformed,
     needs_decode,
     wire_image_handler,
 )
@@ -67,17 +68,57 @@ def _ros2_typestore(schema_name: str, encoding: str, text: str) -> Any:
 
 
 def _json_payload(data: Any) -> Any:
-    return json.loads(bytes(data))
+    b = bytes(data)
+    # json.loads(bytes) first guesses the encoding (BOMs, NUL bytes); for an object or array
+    # whose second byte is not NUL the guess is UTF-8, so decode as it would, without the guess
+    if b[:1] in (b"{", b"[") and b[1:2] != b"\x00":
+        return json.loads(b.decode("utf-8", "surrogatepass"))
+    return json.loads(b)
+
+
+# protobuf decoders by (schema encoding, name, bytes), kept for the process: the message classes
+# built from an embedded FileDescriptorSet depend on those bytes alone, and building them (a
+# descriptor pool and its classes, ~0.2 ms a schema) was a few percent of a short log's ingest;
+# a multi-file ingest (one recording split into files, a fleet's logs) shares one set. Bounded:
+# oldest out first.
+_PROTO_DECODERS: dict[tuple[str, str, bytes], Callable[[Any], Any]] = {}
+_PROTO_DECODERS_MAX = 256
+
+
+def clear_decoder_caches() -> None:
+    """Forget the process's protobuf decoders (:func:`_proto_decoder`) and wire image readers
+    (:func:`drivecore.ingest.pb_image.compressed_image_reader`): the next file builds its own,
+    as the first file of a process does (``bench/ingest.py`` measures every ingest so, since the
+    bare library read builds its decoders for every file)."""
+    from drivecore.ingest.pb_image import _reader_for
+
+    _PROTO_DECODERS.clear()
+    _reader_for.cache_clear()
+
+
+def _proto_decoder(schema: Any) -> Callable[[Any], Any] | None:
+    """A protobuf decoder (payload -> message) for an MCAP schema record, cached by content."""
+    from mcap_protobuf.decoder import DecoderFactory as ProtoFactory
+
+    key = (str(schema.encoding), str(schema.name), bytes(schema.data))
+    dec = _PROTO_DECODERS.get(key)
+    if dec is None:
+        # a factory of its own: its cache is keyed by the schema id, which is per file
+        dec = ProtoFactory().decoder_for("protobuf", schema)
+        if dec is None:
+            return None
+        if len(_PROTO_DECODERS) >= _PROTO_DECODERS_MAX:
+            _PROTO_DECODERS.pop(next(iter(_PROTO_DECODERS)), None)
+        _PROTO_DECODERS[key] = dec
+    return dec
 
 
 class _Decoders:
     """Decoder per (schema id, message encoding), built on first use; None when undecodable."""
 
     def __init__(self) -> None:
-        from mcap_protobuf.decoder import DecoderFactory as ProtoFactory
         from mcap_ros1.decoder import DecoderFactory as Ros1Factory
 
-        self.proto = ProtoFactory()
         self.ros1 = Ros1Factory()
         self.cache: dict[tuple[int, str], Any] = {}
         self.errors: dict[tuple[int, str], str] = {}
@@ -92,8 +133,8 @@ class _Decoders:
             # are, the other decoders get bytes
             if encoding == "json":
                 dec = _json_payload
-            elif encoding == "protobuf":
-                dec = self.proto.decoder_for(encoding, schema)
+            elif encoding == "protobuf" and schema is not None:
+                dec = _proto_decoder(schema)
             elif encoding == "ros1":
                 ros1 = self.ros1.decoder_for(encoding, schema)
                 if ros1 is not None:
@@ -233,14 +274,26 @@ def read_mcap(
                     asm.count(r[1])
                 return
             handler, role, cam, dec, topic = r
+            if handler is wire_image_handler:
+                # a camera image off the wire (most messages of a recording): what dispatch
+                # and wire_image_handler do, inline (three calls less per image)
+                try:
+                    t, frame, view, fmt = dec(data)
+                except Exception as e:  # noqa: BLE001 - any decoder failure is one bad message
+                    _undecodable(asm, topic, log_time, e)
+                    return
+                try:
+                    asm.on_image(cam or frame or "camera", t if t > 0 else log_time, view, fmt, frame)
+                    asm.roles_seen.add(role)
+                except (AttributeError, TypeError, ValueError, KeyError, IndexError) as e:
+                    malformed(asm, topic, log_time, e)
+                return
             if not needs_decode(asm, handler, cam):
                 return
             try:
                 msg = dec(data)
             except Exception as e:  # noqa: BLE001 - any decoder failure is one bad message
-                asm.count(f"undecodable:{topic}")
-                if asm.dropped[f"undecodable:{topic}"] == 1:
-                    asm.warn(f"{topic}: message at t_ns={log_time} failed to decode ({e}); skipped")
+                _undecodable(asm, topic, log_time, e)
                 return
             dispatch(asm, handler, role, cam, msg, log_time, topic)
 
@@ -317,6 +370,12 @@ def read_mcap(
             raise SourceError(
                 path, f"could not build a log from the recording ({type(e).__name__}: {e})"
             ) from e
+
+
+def _undecodable(asm: LogAssembler, topic: str, log_time: int, e: Exception) -> None:
+    asm.count(f"undecodable:{topic}")
+    if asm.dropped[f"undecodable:{topic}"] == 1:
+        asm.warn(f"{topic}: message at t_ns={log_time} failed to decode ({e}); skipped")
 
 
 def _summary_channels(f: Any) -> list[tuple[str, str]]:

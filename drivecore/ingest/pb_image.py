@@ -16,6 +16,7 @@ wins, a repeated sub-message (the timestamp) is merged field by field, strings m
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -65,32 +66,6 @@ def _skip(buf: memoryview, i: int, n: int, wire: int) -> int:
     return i
 
 
-def _signed64(v: int) -> int:
-    return v - (1 << 64) if v >= 1 << 63 else v
-
-
-def _timestamp_ns(buf: memoryview, seconds: int, nanos: int) -> tuple[int, int]:
-    """Merge one encoded google.protobuf.Timestamp into (seconds, nanos)."""
-    i, n = 0, len(buf)
-    while i < n:
-        tag = buf[i]
-        if tag < 0x80:
-            i += 1
-        else:
-            tag, i = _varint(buf, i, n)
-        field, wire = tag >> 3, tag & 7
-        if field == 1 and wire == 0:
-            v, i = _varint(buf, i, n)
-            seconds = _signed64(v)
-        elif field == 2 and wire == 0:
-            v, i = _varint(buf, i, n)
-            # int32: negatives are sign-extended to 64 bits on the wire; the low 32 bits count
-            nanos = ((v & 0xFFFFFFFF) ^ 0x80000000) - 0x80000000
-        else:
-            i = _skip(buf, i, n, wire)
-    return seconds, nanos
-
-
 def _fields(schema_data: bytes, full_name: str) -> dict[str, Any] | None:
     """name -> FieldDescriptorProto of message ``full_name`` in a FileDescriptorSet."""
     from google.protobuf import descriptor_pb2
@@ -108,6 +83,18 @@ def compressed_image_reader(schema_name: str, schema_data: bytes) -> Callable[[A
     None when the schema is another message or lacks the expected fields (use protobuf then)."""
     if schema_name != "foxglove.CompressedImage":
         return None
+    return _reader_for(bytes(schema_data))
+
+
+@functools.lru_cache(maxsize=16)
+def _reader_for(schema_data: bytes) -> Callable[[Any], WireImage] | None:
+    """:func:`compressed_image_reader` of a ``foxglove.CompressedImage`` schema, by its bytes: a
+    pure function of them, so it is built once per process and schema (every camera channel of
+    a file, and every file of a multi-file ingest, shares one; reading the descriptor set is
+    ~0.1 ms each time)."""
+    from google.protobuf.timestamp_pb2 import Timestamp as timestamp_cls
+
+    schema_name = "foxglove.CompressedImage"
     try:
         fields = _fields(schema_data, schema_name)
     except Exception:  # noqa: BLE001 - an unreadable descriptor: the caller's generic path decides
@@ -124,46 +111,56 @@ def compressed_image_reader(schema_name: str, schema_data: bytes) -> Callable[[A
     f_ts, f_frame, f_data, f_fmt = (fields[k].number for k in ("timestamp", "frame_id", "data", "format"))
 
     def parse(payload: Any) -> WireImage:
-        buf = payload if isinstance(payload, memoryview) else memoryview(payload)
+        buf = payload if type(payload) is memoryview else memoryview(payload)
         i, n = 0, len(buf)
-        seconds = nanos = 0
+        ts: Any = None
         frame: Any = b""
         fmt: Any = b""
         data = buf[0:0]
         while i < n:
-            # one-byte varints (every tag here, and the short lengths) read inline: a call per
-            # varint was most of this function's time
+            # one-byte varints (every tag here, and the short lengths) read inline, longer ones
+            # (the image's length) by _varint: a call per varint was most of this function's time
             tag = buf[i]
-            if tag < 0x80:
-                i += 1
-            else:
-                tag, i = _varint(buf, i, n)
-            field, wire = tag >> 3, tag & 7
+            i += 1
+            if tag >= 0x80:
+                tag, i = _varint(buf, i - 1, n)
+            wire = tag & 7
             if wire != 2:
                 i = _skip(buf, i, n, wire)  # unknown field (ours are all length-delimited)
                 continue
-            if i < n and buf[i] < 0x80:
-                ln = buf[i]
-                i += 1
-            else:
-                ln, i = _varint(buf, i, n)
+            if i >= n:
+                raise WireFormatError("truncated varint")
+            ln = buf[i]
+            i += 1
+            if ln >= 0x80:
+                ln, i = _varint(buf, i - 1, n)
             end = i + ln
             if end > n:
                 raise WireFormatError("field runs past the message")
+            field = tag >> 3
             if field == f_data:
                 data = buf[i:end]
             elif field == f_ts:
-                seconds, nanos = _timestamp_ns(buf[i:end], seconds, nanos)
+                # the timestamp's two varints by the protobuf runtime (one C call, where
+                # decoding ~9 varint bytes in Python was half of this function's time); a
+                # second occurrence merges into the first, as in ParseFromString
+                if ts is None:
+                    ts = timestamp_cls()
+                try:
+                    ts.MergeFromString(buf[i:end])
+                except Exception as e:  # noqa: BLE001 - protobuf's DecodeError: a bad payload
+                    raise WireFormatError(f"bad timestamp ({e})") from None
             elif field == f_frame:
                 frame = buf[i:end]
             elif field == f_fmt:
                 fmt = buf[i:end]
             i = end
         try:
-            frame_s, fmt_s = bytes(frame).decode("utf-8"), bytes(fmt).decode("utf-8")
+            frame_s, fmt_s = str(frame, "utf-8"), str(fmt, "utf-8")
         except UnicodeDecodeError as e:
             raise WireFormatError(f"string field is not UTF-8 ({e})") from None
-        return seconds * 1_000_000_000 + nanos, frame_s, data, fmt_s
+        t = ts.seconds * 1_000_000_000 + ts.nanos if ts is not None else 0
+        return t, frame_s, data, fmt_s
 
     return parse
 

@@ -21,6 +21,7 @@ import json
 import logging
 import math
 import re
+import struct
 from array import array
 from collections import Counter, defaultdict
 from collections.abc import Callable
@@ -94,6 +95,10 @@ _TURN = {2: int(TurnIndicator.LEFT), 3: int(TurnIndicator.RIGHT)}
 # Field access, handled once for all encodings
 # --------------------------------------------------------------------------------------------
 
+
+# one agent observation as agent_obs stores it: x, y, z, yaw, vx, vy, l, w, h, type, in_ego
+# (native doubles, as array("d") holds them)
+_OBS = struct.Struct("11d")
 
 _MISSING = object()
 # an object of on_objects whose pose is not finite, as on_object_tuples drops (and counts) it
@@ -209,7 +214,14 @@ def _bytes(data: Any) -> bytes:
 
 
 def _points(pts: Any) -> np.ndarray:
-    return np.array([_xyz(p) for p in pts], np.float64).reshape(-1, 3)
+    """(N, 3) float64 of a sequence of points (x, y, z fields; a missing one reads 0)."""
+    try:
+        # the fields read directly (the common case: every point has all three), the repeated
+        # field taken as a list in one call ([:], no IndexError ending the loop)
+        rows = [(float(p.x), float(p.y), float(p.z)) for p in pts[:]]
+    except (AttributeError, TypeError):
+        rows = [_xyz(p) for p in pts]
+    return np.array(rows, np.float64).reshape(-1, 3)
 
 
 # --------------------------------------------------------------------------------------------
@@ -293,9 +305,15 @@ def _jpeg_header_end(data: bytes | memoryview) -> int:
 def image_structure_ok(data: bytes | memoryview, fmt: str) -> bool:
     """Cheap structural check of encoded image bytes (no pixel decoding)."""
     if fmt == "jpeg":
-        return data[:2] == b"\xff\xd8" and b"\xff\xd9" in bytes(data[-64:]) and _jpeg_header_ok(data)
+        # find, not `in`: bytes.__contains__ first tries the argument as an int and raises (and
+        # clears) a TypeError inside, ~1800 instructions per image
+        return data[:2] == b"\xff\xd8" and bytes(data[-64:]).find(b"\xff\xd9") >= 0 and _jpeg_header_ok(data)
     if fmt == "png":
-        return data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR" and b"IEND" in bytes(data[-16:])
+        return (
+            data[:8] == b"\x89PNG\r\n\x1a\n"
+            and data[12:16] == b"IHDR"
+            and bytes(data[-16:]).find(b"IEND") >= 0
+        )
     return False
 
 
@@ -488,7 +506,7 @@ class LogAssembler:
         # bytes(...) first: a memoryview compares item by item (~25 instructions a byte), bytes
         # with one memcmp, and a JPEG header is hundreds of bytes
         if hdr is not None and bytes(data[: len(hdr)]) == hdr:
-            ok = b"\xff\xd9" in bytes(data[-64:])  # the rest of image_structure_ok's JPEG check
+            ok = bytes(data[-64:]).find(b"\xff\xd9") >= 0  # the rest of image_structure_ok's JPEG check
         else:
             ok = image_structure_ok(data, fmt)
             if ok and fmt == "jpeg":
@@ -511,15 +529,19 @@ class LogAssembler:
             size = image_size(data, fmt)
             self.cam_size[camera] = size
         try:
-            self.writer.add_image(camera, t_ns, data, fmt, size[0], size[1])
+            (self._writer or self.writer).add_image(camera, t_ns, data, fmt, size[0], size[1])
         except StoreError:  # the store refuses a second image of one camera at one time
             self.count("image_duplicate")
             return
         self.images[camera] += 1
-        lo, hi = self.image_span.get(camera, (t_ns, t_ns))
-        self.image_span[camera] = (min(lo, t_ns), max(hi, t_ns))
-        if frame_id:
-            self.cam_frame.setdefault(camera, frame_id.lstrip("/"))
+        # images come in time order: the span is set once and then moves at its end only
+        span = self.image_span.get(camera)
+        if span is None:
+            self.image_span[camera] = (t_ns, t_ns)
+        elif not span[0] <= t_ns <= span[1]:
+            self.image_span[camera] = (min(span[0], t_ns), max(span[1], t_ns))
+        if frame_id and camera not in self.cam_frame:
+            self.cam_frame[camera] = frame_id.lstrip("/")
 
     def on_objects(self, t_ns: int, frame: str, rows: list[dict[str, Any]]) -> None:
         """``rows``: id, type (AgentType), x, y, z, yaw, length, width, height and optional world
@@ -561,7 +583,7 @@ class LogAssembler:
         self.agent_times.append(t_ns)
         in_ego = 1.0 if frame.lstrip("/") in self.profile.ego_frames else 0.0
         t = int(t_ns)
-        isfinite, obs = math.isfinite, self.agent_obs
+        isfinite, obs, pack = math.isfinite, self.agent_obs, _OBS.pack
         for aid, typ, x, y, z, yaw, length, width, height, vx, vy in rows:
             if not (isfinite(x) and isfinite(y) and isfinite(z) and isfinite(yaw)):
                 self.count("agent_pose_nonfinite")
@@ -570,7 +592,9 @@ class LogAssembler:
             if track is None:
                 track = obs[aid] = (array("q"), array("d"))
             track[0].append(t)
-            track[1].extend((x, y, z, yaw, vx, vy, length, width, height, typ, in_ego))
+            # packed in one call and appended as bytes: array.extend converts item by item,
+            # through the generic argument parser (~200 instructions a double)
+            track[1].frombytes(pack(x, y, z, yaw, vx, vy, length, width, height, typ, in_ego))
 
     def on_lights(self, t_ns: int, rows: list[tuple[str, int]]) -> None:
         self.light_msgs += 1
@@ -704,8 +728,21 @@ class LogAssembler:
         for i, aid in enumerate(ids):
             o_t, o_v = self.agent_obs[aid]
             vals = np.frombuffer(o_v, np.float64).reshape(-1, 11)
-            types[i] = Counter(vals[:, 9].astype(np.int64).tolist()).most_common(1)[0][0]
-            dims[i] = np.median(vals[:, 6:9], axis=0)
+            # the type and size seen most (median): one per track nearly always, and then
+            # they are the first row's, without the Counter and the median's partition
+            codes = vals[:, 9]
+            if (codes == codes[0]).all():
+                types[i] = codes[:1].astype(np.int64).tolist()[0]  # converted as below
+            else:
+                types[i] = Counter(codes.astype(np.int64).tolist()).most_common(1)[0][0]
+            box = vals[:, 6:9]
+            bits = box.view(np.int64)
+            # bit for bit the same rows, finite and far from overflow: exactly what the median
+            # (the middle value, or the mean of two equal ones) gives
+            if (bits == bits[0]).all() and (np.abs(box[0]) < 1e300).all():
+                dims[i] = box[0]
+            else:
+                dims[i] = np.median(box, axis=0)
             ot = np.frombuffer(o_t, np.int64)
             js = np.searchsorted(times, ot)
             cols = vals[:, :6].copy()  # x, y, z, yaw, vx, vy
@@ -1140,7 +1177,10 @@ def _h_tf2(asm: LogAssembler, role: str, cam: str | None, msg: Any, log_t: int) 
 
 
 def _h_foxglove_tf(asm: LogAssembler, role: str, cam: str | None, msg: Any, log_t: int) -> None:
-    items = list(fget(msg, "transforms")) if hasattr(msg, "transforms") else [msg]
+    # _get, not hasattr: a protobuf FrameTransform has no such field, and a failed getattr
+    # raises (and catches) an AttributeError inside, ~20x the cost of a hit
+    tfs = _get(msg, "transforms")
+    items = list(tfs) if tfs is not _MISSING else [msg]
     for m in items:
         # foxglove.FrameTransform (protobuf or CDR): fields read directly, no fget fallbacks
         tr, rot = m.translation, m.rotation
@@ -1463,9 +1503,14 @@ def dispatch(
         handler(asm, role, camera, msg, int(log_t))
         asm.roles_seen.add(role)
     except (AttributeError, TypeError, ValueError, KeyError, IndexError) as e:
-        asm.count(f"malformed:{topic}")
-        if asm.dropped[f"malformed:{topic}"] == 1:
-            asm.warn(f"{topic}: message at t_ns={log_t} could not be read ({type(e).__name__}: {e}); skipped")
+        malformed(asm, topic, log_t, e)
+
+
+def malformed(asm: LogAssembler, topic: str, log_t: int, e: Exception) -> None:
+    """Count a message whose handler failed (as :func:`dispatch` does); warn on the first."""
+    asm.count(f"malformed:{topic}")
+    if asm.dropped[f"malformed:{topic}"] == 1:
+        asm.warn(f"{topic}: message at t_ns={log_t} could not be read ({type(e).__name__}: {e}); skipped")
 
 
 __all__ = [
@@ -1479,6 +1524,7 @@ __all__ = [
     "image_format",
     "image_size",
     "infer_connectivity",
+    "malformed",
     "needs_decode",
     "sanitize_log_id",
     "stamp_ns",
