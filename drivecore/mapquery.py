@@ -11,6 +11,7 @@ All coordinates are world-frame metres; headings are radians CCW from +x. Left i
 
 from __future__ import annotations
 
+import hashlib
 import weakref
 from dataclasses import dataclass
 
@@ -157,6 +158,8 @@ class MapIndex:
             if ln.lane_group_id:
                 self._groups.setdefault(ln.lane_group_id, []).append(ln)
         self._dense: dict[int, LaneDense] = {}
+        # per resampled lane: its segments' starts, vectors, squared lengths and lengths
+        self._segs: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
         self._widths: dict[int, float] = {}
         # current_lane answers per exact pose: samples of a log query the same 10 Hz poses
         # again and again (lane changes over each 8 s future, lane position, route path)
@@ -165,6 +168,17 @@ class MapIndex:
         self._successor: dict[tuple[int, tuple[str, ...]], str] = {}
         # the route lanes of the last route asked for (path_ahead asks once per query)
         self._route_lanes: tuple[tuple[tuple[str, ...], tuple[str, ...]], frozenset[str]] | None = None
+
+    def _sharing(self, vmap: VectorMap) -> MapIndex:
+        """An index of ``vmap`` (a map with this index's content) that shares this index's
+        geometry and its geometry caches, with empty per-pose memos of its own."""
+        twin = object.__new__(type(self))
+        twin.__dict__.update(self.__dict__)
+        twin.map = vmap
+        twin._current = {}
+        twin._positions = {}
+        twin._route_lanes = None
+        return twin
 
     # ---------------------------------------------------------------- geometry per lane
 
@@ -216,6 +230,24 @@ class MapIndex:
         got = LaneDense(c, left, right, arc_length(c), np.stack([c, left, right]))
         self._dense[i] = got
         return got
+
+    def _dense_s_of(self, i: int, x: float, y: float) -> float:
+        """``project_to_polyline(dense(i).center, (x, y), dense(i).s)[0]``: the arc length (m) of
+        the point's projection on lane ``i``'s resampled centre, with the centre's segments,
+        their squared lengths and lengths computed once per lane (the same arrays that call
+        computes each time, so the same number)."""
+        got = self._segs.get(i)
+        if got is None:
+            c = self.dense(i).center
+            a, ab = c[:-1], c[1:] - c[:-1]
+            l2 = np.maximum((ab**2).sum(-1), 1e-12)
+            got = self._segs[i] = (a, ab, l2, np.sqrt(l2))
+        a, ab, l2, seg_len = got
+        p = np.array([x, y], np.float64)
+        u = np.clip(((p - a) * ab).sum(-1) / l2, 0.0, 1.0)
+        foot = a + u[:, None] * ab
+        k = int(np.argmin(np.hypot(*(p - foot).T)))
+        return float(self.dense(i).s[k] + u[k] * seg_len[k])
 
     def width(self, i: int) -> float:
         """Lane width (m) at the middle of the lane, from its boundaries or the default."""
@@ -497,7 +529,7 @@ class MapIndex:
         seen: set[str] = set()
         i = self.index_of[lid]
         d = self.dense(i)
-        s0, _, _, _ = project_to_polyline(d.center, np.array([x, y]), d.s)
+        s0 = self._dense_s_of(i, x, y)
         p0 = np.array([np.interp(s0, d.s, d.center[:, 0]), np.interp(s0, d.s, d.center[:, 1])])
         chunks.append(np.concatenate([p0[None], d.center[d.s > s0 + 1e-6]]))
         ids.append(self.ids[i])
@@ -594,15 +626,48 @@ class MapIndex:
 
 
 _CACHE: weakref.WeakKeyDictionary[VectorMap, MapIndex] = weakref.WeakKeyDictionary()
+# content key -> the index first built for a map with that content (the last few kept)
+_BY_CONTENT: dict[str, MapIndex] = {}
+_MAX_BY_CONTENT = 4
 
 
-def map_index(vmap: VectorMap) -> MapIndex:
-    """The :class:`MapIndex` of a map, built on first use and cached for the map's lifetime."""
+def map_index(vmap: VectorMap, content_key: str | None = None) -> MapIndex:
+    """The :class:`MapIndex` of a map, built on first use and cached for the map's lifetime.
+
+    ``content_key`` names the map's content when the caller knows it (e.g. the digests of the
+    store files the map was read from, :func:`map_content_key`): a map with the key of one
+    indexed before shares that index's geometry (trees, polygons, resampled lanes, widths and
+    successor choices, all functions of the content) and gets memos of its own (current lanes,
+    lane positions, route lanes), so the logs of one town build its index once per process.
+    Every answer is the one a fresh index gives."""
     got = _CACHE.get(vmap)
     if got is None:
-        got = MapIndex(vmap)
+        twin = None if content_key is None else _BY_CONTENT.get(content_key)
+        got = MapIndex(vmap) if twin is None else twin._sharing(vmap)
+        if content_key is not None and twin is None:
+            if len(_BY_CONTENT) >= _MAX_BY_CONTENT:
+                _BY_CONTENT.pop(next(iter(_BY_CONTENT)))
+            _BY_CONTENT[content_key] = got
         _CACHE[vmap] = got
     return got
+
+
+def map_content_key(file_digests: list[str | None], vmap: VectorMap) -> str | None:
+    """A content key for :func:`map_index`: the sha256 digests of the files ``vmap`` was read
+    from (None when one is unknown: no key), together with the lane ids and centrelines read
+    from them (so a file altered behind its manifest does not pass for the original)."""
+    if not file_digests or any(d is None for d in file_digests):
+        return None
+    h = hashlib.sha256("|".join(str(d) for d in file_digests).encode())
+    h.update("|".join(ln.id for ln in vmap.lanes).encode())
+    if vmap.lanes:
+        h.update(
+            np.concatenate([np.asarray(ln.centerline, np.float64).reshape(-1) for ln in vmap.lanes]).tobytes()
+        )
+    h.update(
+        f"{len(vmap.crosswalks)}|{len(vmap.stop_lines)}|{len(vmap.areas)}|{len(vmap.drivable_area)}".encode()
+    )
+    return h.hexdigest()
 
 
 # lane-change side codes, shared with the auxiliary label (0 none, 1 left, 2 right)

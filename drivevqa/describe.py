@@ -7,7 +7,9 @@ the ego did.
 A description is lazy: a field is computed the first time a template reads it (and kept), so a
 sample that asks three of the eight tasks does not pay for the other five (the lane, lead
 vehicle and route queries are the expensive ones). What a field contains does not depend on
-what was asked before it.
+what was asked before it, nor on whether the log's :class:`~drivecore.behavior.SampleBatch`
+(the facts of all its sample times computed together) was passed: the batch gives the values
+of the per-sample functions.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from drivecore.behavior import (
     route_instructions,
     window_view,
 )
+from drivecore.behavior.batch import SampleBatch
 from drivecore.behavior.common import centre_of
 from drivecore.mapquery import map_index
 from drivecore.samples import LogLike
@@ -109,15 +112,24 @@ class Description:
     (``gt`` from the logged future for training samples, ``route`` from the route path); both
     are always in the structured instruction."""
 
-    def __init__(self, source: LogLike, t_ns: int, instruction_source: str = "gt") -> None:
+    def __init__(
+        self, source: LogLike, t_ns: int, instruction_source: str = "gt", batch: SampleBatch | None = None
+    ) -> None:
         if instruction_source not in ("gt", "route"):
             raise ValueError("instruction_source must be 'gt' or 'route'")
         self.source, self.t_ns, self.instruction_source = source, int(t_ns), instruction_source
         self.has_map = not source.map.is_empty
-        # the sample's 2 s / 8 s ego window first: every window read below is then a slice of it
-        window_view(source, t_ns, 2.0, 8.0)
-        self.fut, self.fut_valid = future_waypoints(source, t_ns)
-        self.hist, self.hist_valid = history_waypoints(source, t_ns)
+        # the log's batch answers as the per-sample functions do (for every time: one it does
+        # not hold it hands to them), a time it holds without their per-sample numpy calls
+        self.batch = batch if batch is not None and batch.row(t_ns) is not None else None
+        if self.batch is not None:
+            self.fut, self.fut_valid = self.batch.future_waypoints(t_ns)
+            self.hist, self.hist_valid = self.batch.history_waypoints(t_ns)
+        else:
+            # the sample's 2 s / 8 s ego window first: every window read below is then a slice of it
+            window_view(source, t_ns, 2.0, 8.0)
+            self.fut, self.fut_valid = future_waypoints(source, t_ns)
+            self.hist, self.hist_valid = history_waypoints(source, t_ns)
         self.future_complete = bool(self.fut_valid.all())
         self.history_complete = bool(self.hist_valid.all())
         # fields whose window runs past the log's ends (only with padding): templates needing
@@ -140,22 +152,31 @@ class Description:
     # ---- the behaviour facts, each computed once ------------------------------------------
     @cached_property
     def meta(self) -> Any:
+        if self.batch is not None:
+            return self.batch.meta_actions(self.t_ns)
         return meta_actions(self.source, self.t_ns)
 
     @cached_property
     def ctrl(self) -> Any:
+        if self.batch is not None:
+            return self.batch.control_signals(self.t_ns)
         return control_signals(self.source, self.t_ns)
 
     @cached_property
     def state(self) -> Any:
         # the ego state's fields the texts and the structured form read: its lane position and
         # crosswalk distance are left out (the ``lane`` property is the lane position query)
+        if self.batch is not None:
+            return self.batch.ego_state_now(self.t_ns, lane=False, crosswalk=False)
         return ego_state_now(self.source, self.t_ns, lane=False, crosswalk=False)
 
     @cached_property
     def motion(self) -> tuple[float, float, float]:
         """(speed m/s, longitudinal acceleration m/s^2, yaw rate rad/s) now: the same values as
         ``ego_state_now`` reports, without its map and agent queries."""
+        got = None if self.batch is None else self.batch.motion(self.t_ns)
+        if got is not None:
+            return got
         w = self._now
         st, c = w.states, w.cur
         return float(np.hypot(st.vx_mps[c], st.vy_mps[c])), float(st.ax_mps2[c]), float(st.yaw_rate_radps[c])
@@ -179,26 +200,41 @@ class Description:
         lane position: whether a sample has a lane position is asked for every sample."""
         if not self.has_map:
             return None
-        w = self._now
-        cx, cy = centre_of(self.source, w.pose.x, w.pose.y, w.pose.yaw)
-        return map_index(self.source.map).current_lane(cx, cy, w.pose.yaw)
+        x, y, yaw = self._pose
+        cx, cy = centre_of(self.source, x, y, yaw)
+        return map_index(self.source.map).current_lane(cx, cy, yaw)
+
+    @cached_property
+    def _pose(self) -> tuple[float, float, float]:
+        """The ego pose (x m, y m, yaw rad; world frame) now: the current step of the window."""
+        got = None if self.batch is None else self.batch.pose(self.t_ns)
+        if got is not None:
+            return got
+        p = self._now.pose
+        return p.x, p.y, p.yaw
 
     @cached_property
     def lane(self) -> Any:
         """The ego's lane position (``ego_state_now``'s query alone); None off the map."""
         if not self.has_map:
             return None
-        w = self._now
-        cx, cy = centre_of(self.source, w.pose.x, w.pose.y, w.pose.yaw)
-        return map_index(self.source.map).lane_position(cx, cy, w.pose.yaw)
+        x, y, yaw = self._pose
+        cx, cy = centre_of(self.source, x, y, yaw)
+        return map_index(self.source.map).lane_position(cx, cy, yaw)
 
     @cached_property
     def ins_gt(self) -> Any:
+        if self.batch is not None:
+            return self.batch.gt_instructions(self.t_ns)
         return gt_instructions(self.source, self.t_ns)
 
     @cached_property
     def ins_route(self) -> Any:
-        return route_instructions(self.source, self.t_ns) if self.has_map else None
+        if not self.has_map:
+            return None
+        if self.batch is not None:
+            return self.batch.route_instructions(self.t_ns)
+        return route_instructions(self.source, self.t_ns)
 
     @property
     def ins(self) -> Any:
@@ -321,6 +357,10 @@ class Description:
         return "gt" if self.instruction_source == "gt" or not self.has_map else "route"
 
 
-def describe(source: LogLike, t_ns: int, instruction_source: str = "gt") -> Description:
-    """Describe the ego at ``t_ns`` (lazily; see the module docstring)."""
-    return Description(source, t_ns, instruction_source)
+def describe(
+    source: LogLike, t_ns: int, instruction_source: str = "gt", batch: SampleBatch | None = None
+) -> Description:
+    """Describe the ego at ``t_ns`` (lazily; see the module docstring). ``batch``: the log's
+    :class:`~drivecore.behavior.batch.SampleBatch` of its sample times, when the caller has one
+    (the same description, computed with the log's other sample times)."""
+    return Description(source, t_ns, instruction_source, batch)

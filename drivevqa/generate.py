@@ -20,10 +20,11 @@ from typing import Any
 
 import numpy as np
 
+from drivecore.behavior.batch import SampleBatch
 from drivecore.behavior.meta_actions import prefetch_lanes
-from drivecore.behavior.state import prefetch_lead_states
 from drivecore.errors import DriveCoreError
 from drivecore.hashing import rng_for, sha256_hex, stable_id
+from drivecore.mapquery import map_content_key, map_index
 from drivecore.samples import SampleConfig, sample_times
 from drivecore.schema import rig_order
 from drivevqa.describe import Description, describe
@@ -96,6 +97,14 @@ def camera_order(available: Sequence[str], wanted: Sequence[str]) -> list[str]:
 
 
 KEYFRAMES_EXTRA = "drivevqa_keyframes_ns"
+# the store files a log's map is read from (drivecore.store.LogReader.map)
+_MAP_FILES = (
+    "lanes.parquet",
+    "crosswalks.parquet",
+    "stop_lines.parquet",
+    "areas.parquet",
+    "drivable.parquet",
+)
 
 
 class _Fields(dict):  # type: ignore[type-arg]
@@ -177,10 +186,18 @@ def log_candidates(reader: Any, cfg: DriveVQAConfig, templates: TemplateSet | No
     # each camera's image nearest to every sample time, in one search per camera
     t_arr = np.asarray(times, np.int64)
     nearest = {c: _nearest_many(ct, t_arr) for c, ct in cam_times.items()}
+    # the log's map index: shared with the logs of the same map this process described before
+    # (the same content: the same answers), so a town's index is built once
+    if not reader.map.is_empty:
+        files = getattr(reader, "manifest", {}).get("files", {})
+        digests = [files.get(n, {}).get("sha256") for n in _MAP_FILES]
+        map_index(reader.map, map_content_key(digests, reader.map))
     # the current lanes the descriptions will ask for, in one batch (no result changes)
     prefetch_lanes(reader, times)
-    # the lead-vehicle candidates at every sample time, in one interpolation (no result changes)
-    prefetch_lead_states(reader, times)
+    # the behaviour facts of every sample time (waypoints, meta-actions, controls, the logged
+    # instruction, the lead-vehicle candidates) computed for all of them at once: each the
+    # very value of its per-sample function
+    batch = SampleBatch(reader, times)
     rows: list[dict[str, Any]] = []
     seen: set[tuple[str, str, tuple[str, ...]]] = set()
     log_id = reader.log_id
@@ -197,7 +214,7 @@ def log_candidates(reader: Any, cfg: DriveVQAConfig, templates: TemplateSet | No
             continue
         if not have:
             counts["samples_text_only"] += 1
-        d = describe(reader, t, cfg.instruction_source)
+        d = describe(reader, t, cfg.instruction_source, batch)
         avail = {n: d.available(n) for n in needed}
         usable = [
             tpl

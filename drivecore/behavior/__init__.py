@@ -1,9 +1,11 @@
 """Behaviour descriptions of the ego at a sample time (pure functions over a log + t_ns).
 
 Used by DriveVQA (answers), ReasoningVQA (verification) and CAI-Gate (complexity reasons); they
-live in drivecore because the products may not import each other.
+live in drivecore because the products may not import each other. :class:`SampleBatch` answers
+the same questions for all of a log's sample times at once (the same values).
 """
 
+from drivecore.behavior.batch import SampleBatch
 from drivecore.behavior.common import EgoWindow, ego_window, project_points, window_view
 from drivecore.behavior.controls import ControlSignals, control_signals, derived_steering
 from drivecore.behavior.instructions import (
@@ -27,11 +29,12 @@ from drivecore.behavior.meta_actions import (
 )
 from drivecore.behavior.state import (
     EgoStateNow,
+    LeadStates,
     LeadVehicle,
     ego_path,
     ego_state_now,
+    lead_candidates,
     lead_vehicle,
-    prefetch_lead_states,
 )
 from drivecore.behavior.waypoints import (
     format_waypoints,
@@ -49,9 +52,11 @@ __all__ = [
     "EgoWindow",
     "InstructionSegment",
     "Instructions",
+    "LeadStates",
     "LeadVehicle",
     "MetaActionConfig",
     "MetaActions",
+    "SampleBatch",
     "control_signals",
     "derived_steering",
     "ego_path",
@@ -63,12 +68,12 @@ __all__ = [
     "gt_instructions",
     "history_waypoints",
     "instruction_segments",
+    "lead_candidates",
     "lead_vehicle",
     "meta_actions",
     "parse_instructions",
     "parse_waypoints",
     "prefetch_lanes",
-    "prefetch_lead_states",
     "project_points",
     "route_instructions",
     "route_poses",

@@ -78,13 +78,7 @@ def _grid_states(ego: EgoTrack, t_ns: int, n_past: int, n_fut: int) -> EgoStates
             if len(cache.first_t) > _MAX_PHASES_SEEN:
                 cache.first_t.clear()
             return _direct(ego, t, n_past, n_fut)
-        k0 = (int(ego.t_ns[0]) - phase) // DT_NS - _GRID_MARGIN_STEPS
-        k1 = -((phase - int(ego.t_ns[-1])) // DT_NS) + _GRID_MARGIN_STEPS
-        start = phase + k0 * DT_NS
-        got = (start, ego_states_at(ego, start + np.arange(k1 - k0 + 1, dtype=np.int64) * DT_NS))
-        if len(cache.grids) >= _MAX_GRIDS:
-            cache.grids.pop(next(iter(cache.grids)))
-        cache.grids[phase] = got
+        got = _make_grid(ego, cache, phase)
     start, full = got
     i0 = (t - start) // DT_NS - n_past
     i1 = i0 + n_past + n_fut + 1
@@ -97,6 +91,33 @@ def _grid_states(ego: EgoTrack, t_ns: int, n_past: int, n_fut: int) -> EgoStates
         v = getattr(full, f)
         kw[f] = None if v is None else v[i0:i1].copy()
     return EgoStates(**kw)
+
+
+def _make_grid(ego: EgoTrack, cache: _EgoGrids, phase: int) -> tuple[int, EgoStates]:
+    """The whole-track grid of ``phase`` (10 s margins), made and kept in ``cache``."""
+    k0 = (int(ego.t_ns[0]) - phase) // DT_NS - _GRID_MARGIN_STEPS
+    k1 = -((phase - int(ego.t_ns[-1])) // DT_NS) + _GRID_MARGIN_STEPS
+    start = phase + k0 * DT_NS
+    got = (start, ego_states_at(ego, start + np.arange(k1 - k0 + 1, dtype=np.int64) * DT_NS))
+    if len(cache.grids) >= _MAX_GRIDS:
+        cache.grids.pop(next(iter(cache.grids)))
+    cache.grids[phase] = got
+    return got
+
+
+def phase_grid(ego: EgoTrack, phase: int) -> tuple[int, EgoStates] | None:
+    """(start t_ns, states) of the whole-track 10 Hz grid at ``phase`` (``t mod 100 ms``): what
+    :func:`window_view`'s windows at times of that phase are slices of, made now if it is not
+    there yet (for a caller that asks many windows of the phase at once); None for an empty
+    track."""
+    if len(ego) == 0:
+        return None
+    cache = _GRIDS.get(ego)
+    if cache is None:
+        cache = _EgoGrids({}, {})
+        _GRIDS[ego] = cache
+    got = cache.grids.get(int(phase))
+    return got if got is not None else _make_grid(ego, cache, int(phase))
 
 
 def ego_window(source: LogLike, t_ns: int, past_s: float = 2.0, future_s: float = 8.0) -> EgoWindow:

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivecore.behavior.common import RATE_HZ, window_view
-from drivecore.behavior.meta_actions import MetaActionConfig, meta_actions
+from drivecore.behavior.meta_actions import MetaActionConfig, MetaActions, meta_actions
 from drivecore.samples import LogLike
 from drivecore.schema import TurnIndicator
 
@@ -58,6 +58,19 @@ def derived_steering(
     if speed < min_speed_mps:
         return 0.0, yaw_rate, speed
     return float(np.arctan(wheelbase_m * yaw_rate / speed)), yaw_rate, speed
+
+
+def indicator_of(ma: MetaActions) -> TurnIndicator:
+    """The turn indicator a driver would set for these meta-actions (derived, where the log
+    has none): left for a lane change or turn to the left (or a U-turn turning left), right
+    likewise, else none."""
+    u_left = ma.direction == "u_turn" and ma.heading_change_rad > 0
+    u_right = ma.direction == "u_turn" and ma.heading_change_rad < 0
+    if ma.lane_change == "left" or ma.direction == "left_turn" or u_left:
+        return TurnIndicator.LEFT
+    if ma.lane_change == "right" or ma.direction == "right_turn" or u_right:
+        return TurnIndicator.RIGHT
+    return TurnIndicator.NONE
 
 
 def control_signals(
@@ -114,15 +127,7 @@ def control_signals(
                 speed_horizon_s=h, direction_horizon_s=h, lane_change_horizon_s=h, turn_rad=indicator_turn_rad
             ),
         )
-        u_left = ma.direction == "u_turn" and ma.heading_change_rad > 0
-        u_right = ma.direction == "u_turn" and ma.heading_change_rad < 0
-        if ma.lane_change == "left" or ma.direction == "left_turn" or u_left:
-            ind = TurnIndicator.LEFT
-        elif ma.lane_change == "right" or ma.direction == "right_turn" or u_right:
-            ind = TurnIndicator.RIGHT
-        else:
-            ind = TurnIndicator.NONE
-        ind_src = DERIVED
+        ind, ind_src = indicator_of(ma), DERIVED
     return ControlSignals(
         steering_rad=steering,
         steering_source=steering_src,

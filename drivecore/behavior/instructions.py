@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivecore.behavior.common import centre_of, window_view
-from drivecore.geometry import headings, resample_polyline
+from drivecore.geometry import SE2, headings, resample_polyline
 from drivecore.mapquery import map_index
 from drivecore.samples import LogLike
 
@@ -76,18 +76,25 @@ def _segments(
     # command; stop steps are dropped first so their neighbours merge
     h = p[:, 2]
     code = np.where(h > heading_rad, 1, np.where(h < -heading_rad, 2, np.where(ds > stop_step_m, 0, 3)))
+    return _runs(code, ds, drop_stop), length
+
+
+def _runs(code: np.ndarray, ds: np.ndarray, drop_stop: bool) -> list[InstructionSegment]:
+    """The segments of per-step command codes ``code`` (indices into ``_CODES``) with step
+    lengths ``ds`` (m): stop steps dropped first (``drop_stop``, so their neighbours merge),
+    then one segment per run of one command."""
     if drop_stop:
         keep = code != 3
         code, ds = code[keep], ds[keep]
     if not len(code):
-        return [], length
+        return []
     cuts = [0, *(np.flatnonzero(code[1:] != code[:-1]) + 1).tolist(), len(code)]
     out = []
     for a, b in zip(cuts[:-1], cuts[1:]):
         # a run's distance summed step by step, left to right (accumulate is sequential)
         d = float(np.add.accumulate(ds[a:b])[-1]) if b - a > 1 else float(ds[a])
         out.append(InstructionSegment(_CODES[int(code[a])], round(d, 2)))
-    return out, length
+    return out
 
 
 def _from_poses(source_name: str, poses: np.ndarray, kw: dict[str, float]) -> Instructions:
@@ -130,26 +137,34 @@ def route_poses(
 ) -> np.ndarray:
     """The route path ahead as (N, 3) ego-frame poses (x, y, relative heading) every
     ``spacing_m``, from the ego centre's projection on its lane; (0, 3) when off the map."""
-    w = window_view(source, t_ns, 0.0, 0.0)
-    cx, cy = centre_of(source, w.pose.x, w.pose.y, w.pose.yaw)
+    return _route_poses_at(source, window_view(source, t_ns, 0.0, 0.0).pose, max_length_m, spacing_m)
+
+
+def _route_poses_at(source: LogLike, pose: SE2, max_length_m: float, spacing_m: float) -> np.ndarray:
+    """:func:`route_poses` from the ego pose (reference point, world frame)."""
+    cx, cy = centre_of(source, pose.x, pose.y, pose.yaw)
     index = map_index(source.map)
-    lane = index.current_lane(cx, cy, w.pose.yaw)
+    lane = index.current_lane(cx, cy, pose.yaw)
     if lane is None:
         return np.zeros((0, 3))
     # the lane is found from the box centre; the path starts at the reference point's projection
-    path = index.path_ahead(w.pose.x, w.pose.y, w.pose.yaw, source.route, max_length_m, start_lane=lane)
+    path = index.path_ahead(pose.x, pose.y, pose.yaw, source.route, max_length_m, start_lane=lane)
     if path is None or path.length_m < spacing_m:
         return np.zeros((0, 3))
     n = int(path.length_m // spacing_m) + 1
     pts = resample_polyline(path.xy, n)
-    local = w.pose.apply_inverse(pts)
+    local = pose.apply_inverse(pts)
     h = headings(local)
     return np.concatenate([local, h[:, None]], -1)[1:]
 
 
 def route_instructions(source: LogLike, t_ns: int, max_length_m: float = 120.0, **kw: float) -> Instructions:
     """Instructions from the route/reference path (lane centrelines along the route)."""
-    poses = route_poses(source, t_ns, max_length_m)
+    return _route_instructions_of(route_poses(source, t_ns, max_length_m), kw)
+
+
+def _route_instructions_of(poses: np.ndarray, kw: dict[str, float]) -> Instructions:
+    """The route instructions of :func:`route_poses`' poses ``poses``."""
     if not len(poses):
         return Instructions("route", (), KEEP_GOING, 0.0)
     return _from_poses("route", poses, kw)

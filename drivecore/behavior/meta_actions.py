@@ -74,6 +74,31 @@ def _speeds(xy: np.ndarray) -> np.ndarray:
     return np.concatenate([d[:1], d]) if len(d) else np.zeros(len(xy))
 
 
+def speed_class(v_now_mps: float, v_end_mps: float, cfg: MetaActionConfig) -> str:
+    """The speed meta-action from the speed now and at the end of the speed horizon (m/s)."""
+    if v_end_mps < cfg.stop_speed_mps:
+        return "stop"
+    if v_end_mps - v_now_mps > cfg.speed_band_mps:
+        return "accelerate"
+    if v_end_mps - v_now_mps < -cfg.speed_band_mps:
+        return "slow"
+    return "keep"
+
+
+def direction_class(path_len_m: float, dpsi_rad: float, cfg: MetaActionConfig) -> str:
+    """The direction meta-action from the path length (m) and the heading change (rad, left
+    positive) over the direction horizon."""
+    if path_len_m < cfg.min_path_m:
+        return "straight"
+    if abs(dpsi_rad) >= cfg.uturn_rad:
+        return "u_turn"
+    if dpsi_rad >= cfg.turn_rad:
+        return "left_turn"
+    if dpsi_rad <= -cfg.turn_rad:
+        return "right_turn"
+    return "straight"
+
+
 def meta_actions(source: LogLike, t_ns: int, cfg: MetaActionConfig | None = None) -> MetaActions:
     """Meta-actions of the ego from ``t_ns`` on (horizons are truncated at the end of the log)."""
     cfg = cfg or MetaActionConfig()
@@ -90,29 +115,13 @@ def meta_actions(source: LogLike, t_ns: int, cfg: MetaActionConfig | None = None
     v_now = float(v[c])
     k = end(cfg.speed_horizon_s)
     v_end = float(v[k])
-    if v_end < cfg.stop_speed_mps:
-        speed = "stop"
-    elif v_end - v_now > cfg.speed_band_mps:
-        speed = "accelerate"
-    elif v_end - v_now < -cfg.speed_band_mps:
-        speed = "slow"
-    else:
-        speed = "keep"
+    speed = speed_class(v_now, v_end, cfg)
 
     k = end(cfg.direction_horizon_s)
     steps = np.mod(np.diff(st.yaw_rad[c : k + 1]) + np.pi, 2 * np.pi) - np.pi
     dpsi = float(steps.sum())
     path_len = float(np.hypot(*np.diff(w.local_xy[c : k + 1], axis=0).T).sum()) if k > c else 0.0
-    if path_len < cfg.min_path_m:
-        direction = "straight"
-    elif abs(dpsi) >= cfg.uturn_rad:
-        direction = "u_turn"
-    elif dpsi >= cfg.turn_rad:
-        direction = "left_turn"
-    elif dpsi <= -cfg.turn_rad:
-        direction = "right_turn"
-    else:
-        direction = "straight"
+    direction = direction_class(path_len, dpsi, cfg)
 
     k = end(cfg.lane_change_horizon_s)
     lane_change, lc_source = _lane_change(source, w, c, k, cfg)
@@ -148,20 +157,45 @@ def prefetch_lanes(source: LogLike, times_ns: Sequence[int], cfg: MetaActionConf
 
 def _lane_change(source: LogLike, w: EgoWindow, c: int, k: int, cfg: MetaActionConfig) -> tuple[str, str]:
     st = w.states
-    index = map_index(source.map)
     step = int(0.5 * RATE_HZ)
     ks = np.arange(c, k + 1, step)
     if ks[-1] != k:
         ks = np.append(ks, k)
     cx, cy = centre_of(source, w.pose.x, w.pose.y, w.pose.yaw)
-    if index.current_lane(cx, cy, w.pose.yaw) is not None:
-        ox, oy = ego_centers_xy(source.meta, st.x_m[ks], st.y_m[ks], st.yaw_rad[ks])
-        events = detect_lane_changes(index, ox, oy, st.yaw_rad[ks], st.valid[ks])
+    on_lane = map_index(source.map).current_lane(cx, cy, w.pose.yaw) is not None
+    centres = ego_centers_xy(source.meta, st.x_m[ks], st.y_m[ks], st.yaw_rad[ks]) if on_lane else None
+    return _lane_change_of(
+        source,
+        on_lane,
+        centres,
+        st.yaw_rad[ks],
+        st.valid[ks],
+        float(w.local_xy[k, 1]),
+        float(w.local_yaw[k]),
+        cfg,
+    )
+
+
+def _lane_change_of(
+    source: LogLike,
+    on_lane: bool,
+    centres: tuple[np.ndarray, np.ndarray] | None,
+    yaws: np.ndarray,
+    valid: np.ndarray,
+    y_end: float,
+    dyaw: float,
+    cfg: MetaActionConfig,
+) -> tuple[str, str]:
+    """The lane change and its source: from the lanes of the box centres ``centres`` (world m,
+    every 0.5 s to the horizon, with their headings and validity) when the ego is on a lane now
+    (``on_lane``), else from the lateral offset ``y_end`` (m) and heading change ``dyaw`` (rad)
+    at the horizon, in the current ego frame."""
+    if on_lane:
+        assert centres is not None
+        events = detect_lane_changes(map_index(source.map), centres[0], centres[1], yaws, valid)
         if not events:
             return "none", "map"
         return ("left" if events[0][1] == LANE_CHANGE_LEFT else "right"), "map"
-    y_end = float(w.local_xy[k, 1])
-    dyaw = float(w.local_yaw[k])
     if (
         abs(dyaw) <= cfg.lane_change_max_heading_rad
         and abs(y_end) >= cfg.lateral_fraction * DEFAULT_LANE_WIDTH_M

@@ -59,13 +59,14 @@ def format_waypoints(points: np.ndarray) -> str:
     pts = np.asarray(points, np.float64).reshape(-1, 2)
     if not len(pts):
         return "[PT]"
-    # Python floats (``tolist``): formatting numpy scalars one by one costs several times more;
-    # each pair in one format (``_signed`` of both, inline)
-    return (
-        "[PT, "
-        + ", ".join(f"({round(x, 2) + 0.0:+.2f}, {round(y, 2) + 0.0:+.2f})" for x, y in pts.tolist())
-        + "]"
-    )
+    # Python floats (``tolist``): formatting numpy scalars one by one costs several times more.
+    # ``_signed`` of each value without its ``round``: ``round(v, 2)`` and the ``.2f`` format
+    # both round the exact binary value to two decimals (half to even), so they give the same
+    # digits; what the ``+ 0.0`` did (a value that rounds to zero prints as +0.00, never
+    # -0.00) is one replace over the whole text: "-0.00" only ever stands for such a value
+    # (two decimals: a comma or a parenthesis follows it)
+    text = "[PT, " + ", ".join([f"({x:+.2f}, {y:+.2f})" for x, y in pts.tolist()]) + "]"
+    return text.replace("-0.00", "+0.00")
 
 
 def parse_waypoints(text: str) -> np.ndarray:

@@ -8,7 +8,6 @@ timeline and times off the prefetched set."""
 from __future__ import annotations
 
 import dataclasses
-import importlib
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +15,8 @@ import pytest
 import shapely
 
 import drivecore.mapquery as mapquery
-from drivecore.behavior import ego_path, ego_state_now, lead_vehicle, prefetch_lanes, prefetch_lead_states
+from drivecore.behavior import LeadStates, ego_path, ego_state_now, lead_vehicle, prefetch_lanes
+from drivecore.behavior.batch import SampleBatch
 from drivecore.behavior.common import centre_of, window_view
 from drivecore.geometry import arc_length
 from drivecore.mapquery import MapIndex, PathAhead, map_index
@@ -26,8 +26,6 @@ from drivecore.store import SceneStore
 from tests.drivecore.test_behavior_cache import _shifted, _times
 from tests.drivecore.test_behavior_shared import _bits, _logs, _valid_now
 from tests.drivecore.test_features_logs import straight_log, turn_log
-
-state_mod = importlib.import_module("drivecore.behavior.state")
 
 
 def _distances_plain(index: MapIndex, path: PathAhead) -> dict[str, float | None]:
@@ -170,66 +168,44 @@ def test_distances_along_equal_one_polygon_at_a_time() -> None:
     assert min(n_found.values()) > 0  # every kind was found on some path
 
 
-def _fresh_leads() -> None:
-    state_mod._LEAD.clear()
-    state_mod._PENDING.clear()
-
-
-def _leads(log: object, times: list[int]) -> list[object]:
+def _leads(log: object, times: list[int], states: LeadStates | None = None) -> list[object]:
     out = []
     for t in times:
         path, straight = ego_path(log, t)  # type: ignore[arg-type]
-        out.append(lead_vehicle(log, t, path.xy if path is not None and len(path.xy) >= 2 else straight))  # type: ignore[arg-type]
-        out.append(lead_vehicle(log, t, straight, max_lateral_m=4.0))  # type: ignore[arg-type]
+        cand = None if states is None else states.at(t)
+        out.append(
+            lead_vehicle(
+                log, t, path.xy if path is not None and len(path.xy) >= 2 else straight, candidates=cand
+            )  # type: ignore[arg-type]
+        )
+        out.append(lead_vehicle(log, t, straight, max_lateral_m=4.0, candidates=cand))  # type: ignore[arg-type]
     return out
 
 
-class _NoWeakref:
-    """A log-like source that takes no weak reference."""
-
-    __slots__ = ("agents", "ego", "map", "meta", "route")
-
-    def __init__(self, log: Log) -> None:
-        self.meta, self.ego, self.agents, self.map, self.route = (
-            log.meta,
-            log.ego,
-            log.agents,
-            log.map,
-            log.route,
-        )
-
-
-def test_prefetched_lead_states_give_the_same_lead_vehicles(tmp_path: Path) -> None:
+def test_lead_states_give_the_same_lead_vehicles(tmp_path: Path) -> None:
     logs = [*_logs(), _shifted(straight_log(n_steps=80, log_id="none"), 0)]
     logs[-1].agents = AgentTracks.empty(logs[-1].ego.t_ns)  # no agents at all
     n_leads = 0
     for log in logs:
         times = [t for t in _times(log) if _valid_now(log, t)]
-        _fresh_leads()
         ref = _leads(log, times)
         n_leads += sum(v is not None for v in ref)
-        for source in (log, _NoWeakref(log)):
-            # every other time prefetched: the rest are interpolated alone
-            _fresh_leads()
-            prefetch_lead_states(source, times[::2])  # type: ignore[arg-type]
-            assert _bits(_leads(source, times)) == _bits(ref)
-            _fresh_leads()
-            prefetch_lead_states(source, [*times, times[0] + 1])  # type: ignore[arg-type]
-            assert _bits(_leads(source, times)) == _bits(ref)
-        prefetch_lead_states(log, [])  # nothing to do
+        # every other time in the batch: the rest are interpolated alone
+        assert _bits(_leads(log, times, LeadStates(log.agents, times[::2]))) == _bits(ref)
+        assert _bits(_leads(log, times, LeadStates(log.agents, [*times, times[0] + 1]))) == _bits(ref)
+        assert _bits(_leads(log, times, LeadStates(log.agents, []))) == _bits(ref)
     assert n_leads > 20
-    # a store's agents are not read by the prefetch, only when a lead vehicle is asked for
+    # a store's agents are not read by a log's batch, only when a lead vehicle is asked for
     s = SceneStore(tmp_path / "s")
     s.write(next(lg for lg in logs if lg.meta.log_id == "stopgo"))
     times = _times(s.open("stopgo").load())
     reader = s.open("stopgo")
-    _fresh_leads()
-    prefetch_lead_states(reader, times)
-    assert "agents" not in reader.__dict__ and len(state_mod._PENDING) == 1
-    got = _leads(reader, times)
-    assert "agents" in reader.__dict__ and not state_mod._PENDING and len(state_mod._LEAD) == 1
-    _fresh_leads()
-    assert _bits(got) == _bits(_leads(reader, times))
+    batch = SampleBatch(reader, times)  # type: ignore[arg-type]
+    assert "agents" not in reader.__dict__
+    got = [ego_state_now(reader, t, lead_states=batch.lead_states) for t in times if _valid_now(reader, t)]  # type: ignore[arg-type]
+    assert "agents" in reader.__dict__
+    assert _bits(got) == _bits([ego_state_now(reader, t) for t in times if _valid_now(reader, t)])  # type: ignore[arg-type]
+    assert any(st.lead is not None for st in got)
 
 
 def test_ego_state_without_lane_and_crosswalk_keeps_every_other_field() -> None:

@@ -1,5 +1,6 @@
 """Phase 1's per-log batches (the scenario tags near every sample time in one pass, the
-lead-vehicle candidates interpolated at every sample time at once, the ego state without the
+log's SampleBatch (waypoints, meta-actions, controls, the logged instruction and the
+lead-vehicle candidates of every sample time at once), the ego state without the
 lane and crosswalk queries no field reads, distances along the path a kind at a time) give the
 very candidate rows and descriptions of the per-sample forms they replace."""
 
@@ -10,11 +11,11 @@ from typing import Any
 
 import pytest
 
-import drivecore.behavior.state as state_mod
 import drivecore.mapquery as mapquery
 import drivevqa.describe as describe_mod
 import drivevqa.generate as generate_mod
 from drivecore.behavior import ego_state_now
+from drivecore.behavior.batch import SampleBatch
 from drivecore.schema import ScenarioTag
 from drivecore.store import SceneStore
 from drivevqa.generate import _tags_near_many, log_candidates
@@ -54,7 +55,7 @@ def test_tags_near_many_equal_the_scan() -> None:
 def _per_sample(monkeypatch: pytest.MonkeyPatch) -> None:
     """Back to the per-sample forms: tags scanned per sample, lead agents interpolated per
     call, the full ego state, the distances one polygon at a time."""
-    monkeypatch.setattr(generate_mod, "prefetch_lead_states", lambda *a, **k: None)
+    monkeypatch.setattr(generate_mod, "SampleBatch", lambda *a, **k: None)
     monkeypatch.setattr(
         generate_mod, "_tags_near_many", lambda reader, times: [_tags_near(reader, t) for t in times]
     )
@@ -62,8 +63,6 @@ def _per_sample(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(
         mapquery.MapIndex, "distances_along", lambda self, path, crosswalk=True: _distances_plain(self, path)
     )
-    state_mod._LEAD.clear()
-    state_mod._PENDING.clear()
     mapquery._CACHE.clear()
 
 
@@ -81,12 +80,19 @@ def test_candidates_and_descriptions_equal_the_per_sample_forms(
     monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
     logs = sorted(SceneStore(store_of(tmp_path, _with_tags(_logs()))), key=lambda r: r.log_id)
-    got = [(_facts(lg, c), log_candidates(lg, c)) for c in _CONFIGS for lg in logs]
-    assert state_mod._LEAD  # the batch was used
+    made: list[SampleBatch] = []
+
+    def recording(reader: Any, times: list[int]) -> SampleBatch:
+        made.append(SampleBatch(reader, times))
+        return made[-1]
+
+    monkeypatch.setattr(generate_mod, "SampleBatch", recording)
+    got = [(_facts(lg, c, batched=True), log_candidates(lg, c)) for c in _CONFIGS for lg in logs]
+    # the batches were used: rows of them, their lead-vehicle candidates asked for
+    assert sum(b.n for b in made) > 100 and any("lead_states" in b.__dict__ for b in made)
     _per_sample(monkeypatch)
     fresh = sorted(SceneStore(tmp_path / "store"), key=lambda r: r.log_id)
     ref = [(_facts(lg, c), log_candidates(lg, c)) for c in _CONFIGS for lg in fresh]
-    assert not state_mod._LEAD
     assert [g[0] for g in got] == [r[0] for r in ref]
     assert [(g[1].rows, g[1].counts) for g in got] == [(r[1].rows, r[1].counts) for r in ref]
     rows = [row for g in got for row in g[1].rows]

@@ -18,6 +18,7 @@ import drivecore.behavior.common as common
 import drivecore.mapquery as mapquery
 import drivevqa.describe as describe_mod
 import drivevqa.generate as generate_mod
+from drivecore.behavior.batch import SampleBatch
 from drivecore.schema import Log, VectorMap
 from drivecore.store import SceneStore
 from drivevqa.describe import STRUCTURED_PARTS, TEXT_FIELDS, describe
@@ -44,11 +45,12 @@ def _render_plain(text: str, fields: dict[str, str]) -> str:
 
 
 def _plain(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Back to the plain forms: a fresh window per call, ``re.sub`` rendering."""
+    """Back to the plain forms: a fresh window per call, ``re.sub`` rendering, no log batch."""
     for m in (*_BEHAVIOUR, describe_mod):
         monkeypatch.setattr(m, "window_view", common.ego_window)
     monkeypatch.setattr(generate_mod, "render", _render_plain)
     monkeypatch.setattr(generate_mod, "prefetch_lanes", lambda *a, **k: None)
+    monkeypatch.setattr(generate_mod, "SampleBatch", lambda *a, **k: None)  # every fact per sample
     common._SHARED.clear()
     mapquery._CACHE.clear()  # fresh map indexes: every current lane from its own query
 
@@ -77,10 +79,13 @@ def _logs() -> list[Log]:
     return [with_cameras(lg, every=5) for lg in logs]
 
 
-def _facts(log: Any, cfg: DriveVQAConfig) -> list[Any]:
+def _facts(log: Any, cfg: DriveVQAConfig, batched: bool = False) -> list[Any]:
+    """Every fact of every sample's description (``batched``: with the log's SampleBatch)."""
     out = []
-    for t in sample_times_for(log, cfg):
-        d = describe(log, t, cfg.instruction_source)
+    times = sample_times_for(log, cfg)
+    batch = SampleBatch(log, times) if batched else None
+    for t in times:
+        d = describe(log, t, cfg.instruction_source, batch)
         text = {k: d.text[k] for k in TEXT_FIELDS if k in d.text}
         structured = {k: d.structured[k] for k in STRUCTURED_PARTS}
         assert d.instruction_source_used == str(d.ins.source)  # without computing them, the same
@@ -105,7 +110,7 @@ def test_descriptions_and_candidates_equal_the_plain_forms(
     monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
     logs = sorted(SceneStore(store_of(tmp_path, _logs())), key=lambda r: r.log_id)
-    got = [(_facts(lg, c), log_candidates(lg, c)) for c in _CONFIGS for lg in logs]
+    got = [(_facts(lg, c, batched=True), log_candidates(lg, c)) for c in _CONFIGS for lg in logs]
     _plain(monkeypatch)
     ref = [(_facts(lg, c), log_candidates(lg, c)) for c in _CONFIGS for lg in logs]
     assert [g[0] for g in got] == [r[0] for r in ref]
