@@ -36,6 +36,7 @@ import hashlib
 import json
 import os
 import shutil
+import struct
 import threading
 from array import array
 from collections.abc import Iterable, Iterator
@@ -118,6 +119,21 @@ def _digests_key(info: dict[str, Any]) -> str | None:
     return next((k for k in ("digests_sha256", "images_sha256") if k in info), None)
 
 
+# an image index record, native byte order without padding (as _ImageIndex.rows packs it)
+_ROW = np.dtype(
+    [
+        ("cam", "=i4"),
+        ("fmt", "=i4"),
+        ("t_ns", "=i8"),
+        ("width", "=i4"),
+        ("height", "=i4"),
+        ("offset", "=i8"),
+        ("length", "=i8"),
+    ]
+)
+_ROW_PACK = struct.Struct("=iiqiiqq").pack
+
+
 class _ImageIndex:
     """The image index of one log as compact columns (about 90 bytes per image, no per-image
     Python objects), so a long log's index stays small while its images stream to disk.
@@ -131,13 +147,10 @@ class _ImageIndex:
         self._cam_code: dict[str, int] = {}
         self.fmt_names: list[str] = []
         self._fmt_code: dict[str, int] = {}
-        self.cam = array("i")
-        self.fmt = array("i")
-        self.t_ns = array("q")
-        self.width = array("i")
-        self.height = array("i")
-        self.offset = array("q")
-        self.length = array("q")
+        # one packed record per image (_ROW: camera code, format code, t_ns, width, height,
+        # offset, length): one struct call per image, where an append per column went through
+        # the generic argument parser seven times
+        self.rows = bytearray()
         self.digests = bytearray()
         # duplicate check: images of a camera nearly always arrive in time order, so a time past
         # the camera's latest is new without a lookup; an earlier one is searched for in that
@@ -146,7 +159,7 @@ class _ImageIndex:
         self._cam_last: list[int] = []
 
     def __len__(self) -> int:
-        return len(self.t_ns)
+        return len(self.rows) // _ROW.itemsize
 
     def _code(self, name: str, codes: dict[str, int], names: list[str]) -> int:
         c = codes.get(name)
@@ -171,28 +184,24 @@ class _ImageIndex:
         self._cam_times[c].append(t_ns)
         if t_ns > self._cam_last[c]:
             self._cam_last[c] = t_ns
-        self.cam.append(c)
-        self.fmt.append(self._code(fmt, self._fmt_code, self.fmt_names))
-        self.t_ns.append(t_ns)
-        self.width.append(width)
-        self.height.append(height)
-        self.offset.append(offset)
-        self.length.append(n)
+        self.rows += _ROW_PACK(
+            c, self._code(fmt, self._fmt_code, self.fmt_names), t_ns, width, height, offset, n
+        )
         self.digests += digest
 
     def table(self) -> pa.Table:
         """The index sorted by (t_ns, camera name), as ``images.parquet`` stores it."""
         n = len(self)
-        cam = np.frombuffer(self.cam, np.int32) if n else np.zeros(0, np.int32)
-        t = np.frombuffer(self.t_ns, np.int64) if n else np.zeros(0, np.int64)
+        rec = np.frombuffer(self.rows, _ROW) if n else np.zeros(0, _ROW)
+        cam = np.ascontiguousarray(rec["cam"])
+        t = np.ascontiguousarray(rec["t_ns"])
         # rank of each camera code in name order, so the sort matches sorting by the name
         rank = np.argsort(np.argsort(np.array(self.cam_names, dtype=object), kind="stable"), kind="stable")
         order = np.lexsort((rank[cam] if n else cam, t)) if n else np.zeros(0, np.int64)
         take = pa.array(order, pa.int64())
 
-        def col(a: array[int], np_type: Any, pa_type: pa.DataType) -> pa.Array:
-            v = np.frombuffer(a, np_type) if n else np.zeros(0, np_type)
-            return pa.array(v, pa_type).take(take)
+        def col(name: str, pa_type: pa.DataType) -> pa.Array:
+            return pa.array(np.ascontiguousarray(rec[name]), pa_type).take(take)
 
         hexed = self.digests.hex().encode("ascii")  # 2 * IMAGE_DIGEST_BYTES hex digits per image
         w = 2 * IMAGE_DIGEST_BYTES
@@ -201,14 +210,14 @@ class _ImageIndex:
         )
         return pa.table(
             {
-                "camera": pa.array(self.cam_names, pa.string()).take(col(self.cam, np.int32, pa.int32())),
-                "t_ns": col(self.t_ns, np.int64, pa.int64()),
-                "format": pa.array(self.fmt_names, pa.string()).take(col(self.fmt, np.int32, pa.int32())),
-                "width": col(self.width, np.int32, pa.int32()),
-                "height": col(self.height, np.int32, pa.int32()),
+                "camera": pa.array(self.cam_names, pa.string()).take(col("cam", pa.int32())),
+                "t_ns": col("t_ns", pa.int64()),
+                "format": pa.array(self.fmt_names, pa.string()).take(col("fmt", pa.int32())),
+                "width": col("width", pa.int32()),
+                "height": col("height", pa.int32()),
                 "digest": digest.take(take),
-                "offset": col(self.offset, np.int64, pa.int64()),
-                "length": col(self.length, np.int64, pa.int64()),
+                "offset": col("offset", pa.int64()),
+                "length": col("length", pa.int64()),
             }
         )
 
@@ -254,6 +263,21 @@ class LogWriter:
         """Append one encoded image. ``data`` may be any contiguous byte buffer (bytes, a
         memoryview, a uint8 array): it is hashed and written without a copy."""
         t = int(t_ns)
+        digest = self.append_image(camera, t, data, fmt, width, height)
+        return ImageRecord(camera, t, fmt, int(width), int(height), None, digest.hex())
+
+    def append_image(
+        self,
+        camera: str,
+        t_ns: int,
+        data: bytes | bytearray | memoryview | np.ndarray,
+        fmt: str = "jpeg",
+        width: int = 0,
+        height: int = 0,
+    ) -> bytes:
+        """:meth:`add_image` without building its record (a streaming ingest keeps none: one
+        object and one hex string less per image); returns the image's raw digest."""
+        t = int(t_ns)
         if self._index.has(camera, t):
             raise StoreError(f"log {self.log_id}: two images for camera {camera} at t_ns={t_ns}")
         buf: bytes | memoryview
@@ -270,7 +294,7 @@ class LogWriter:
         n = len(buf)
         self._index.add(camera, t, fmt, int(width), int(height), digest, self._offset, n)
         self._offset += n
-        return ImageRecord(camera, t, fmt, int(width), int(height), None, digest.hex())
+        return digest
 
     def abort(self) -> None:
         self._bin.abort()

@@ -529,7 +529,7 @@ class LogAssembler:
             size = image_size(data, fmt)
             self.cam_size[camera] = size
         try:
-            (self._writer or self.writer).add_image(camera, t_ns, data, fmt, size[0], size[1])
+            (self._writer or self.writer).append_image(camera, t_ns, data, fmt, size[0], size[1])
         except StoreError:  # the store refuses a second image of one camera at one time
             self.count("image_duplicate")
             return

@@ -202,6 +202,36 @@ def test_writer_takes_buffers_and_refuses_duplicates_out_of_order(tmp_path: Path
     assert [(i.camera, i.t_ns) for i in r.images] == [("CAM_B0", 100), ("CAM_F0", 100), ("CAM_F0", 300)]
 
 
+def test_append_image_writes_what_add_image_writes(tmp_path: Path) -> None:
+    """The record-less append (the streaming ingest's) gives the same store, widths, heights,
+    formats, offsets and all, and returns the raw digest of the record's hex id."""
+    log = straight_road_log(n_steps=10)
+    frames = [("CAM_F0", 300, b"\xff\xd8a", "jpeg", 640, 360), ("CAM_B0", 100, b"\x89PNGb", "png", 32, 24)]
+    frames.append(("CAM_F0", 100, b"\xff\xd8cc", "jpeg", 640, 360))  # out of order
+    a = SceneStore(tmp_path / "a").writer(log.log_id)
+    b = SceneStore(tmp_path / "b").writer(log.log_id)
+    for cam, t, data, fmt, w, h in frames:
+        rec = a.add_image(cam, t, data, fmt, w, h)
+        assert b.append_image(cam, t, data, fmt, w, h).hex() == rec.digest
+    with pytest.raises(StoreError, match="two images"):
+        b.append_image("CAM_F0", 100, b"again")
+    a.finish(log)
+    b.finish(log)
+    files = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*") if p.is_file())
+    assert files and all(
+        (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes() for f in files
+    )
+    got = [
+        (i.camera, i.t_ns, i.format, i.width, i.height)
+        for i in SceneStore(tmp_path / "b").open(log.log_id).images
+    ]
+    assert got == [
+        ("CAM_B0", 100, "png", 32, 24),
+        ("CAM_F0", 100, "jpeg", 640, 360),
+        ("CAM_F0", 300, "jpeg", 640, 360),
+    ]
+
+
 def test_image_index_memory_does_not_hold_per_image_objects(tmp_path: Path) -> None:
     """The writer's per-image bookkeeping stays ~100 bytes (compact columns, no dicts)."""
     import tracemalloc
