@@ -290,20 +290,33 @@ def _released(pool: cf.ProcessPoolExecutor) -> Iterator[cf.ProcessPoolExecutor]:
     pool.shutdown(wait=False)
 
 
+_HAND_OVERS_LOCK = threading.Lock()
+_HAND_OVERS: list[float] = []  # the interval to restore, while builds with a pool run
+
+
 @contextlib.contextmanager
 def _prompt_hand_overs(interval_s: float = 0.0005) -> Iterator[None]:
     """The interpreter's GIL switch interval lowered (from 5 ms) while this process shares the
     work with pool workers: the threads that pass results and the next items to and from the
     workers wait for the GIL while this process works on a local item, and each hand-over left
     a worker idle for up to one interval, several times per log. Measured on the 24-log bench,
-    the worker's idle time between describe items roughly halved. Restored on exit; the
-    interval only changes how soon a waiting thread gets the GIL, never a result."""
-    old = sys.getswitchinterval()
-    sys.setswitchinterval(min(old, interval_s))
+    the worker's idle time between describe items roughly halved. The interval only changes how
+    soon a waiting thread gets the GIL, never a result. It is process-wide: builds running at
+    once (threads of one process) share one setting, and the last one to finish restores the
+    interval the first one found."""
+    with _HAND_OVERS_LOCK:
+        if not _HAND_OVERS:
+            _HAND_OVERS.append(sys.getswitchinterval())
+            sys.setswitchinterval(min(_HAND_OVERS[0], interval_s))
+        else:
+            _HAND_OVERS.append(_HAND_OVERS[0])
     try:
         yield
     finally:
-        sys.setswitchinterval(old)
+        with _HAND_OVERS_LOCK:
+            old = _HAND_OVERS.pop()
+            if not _HAND_OVERS:
+                sys.setswitchinterval(old)
 
 
 def _map_shared(

@@ -143,6 +143,24 @@ def test_shared_map_keeps_items_queued_at_the_workers_and_hands_out_in_the_given
         build_mod._map_shared(remote, local, items, pool, 1, None, order=[0, 0, 1])
 
 
+def test_switch_interval_is_restored_after_overlapping_builds() -> None:
+    import sys
+
+    before = sys.getswitchinterval()
+    a = build_mod._prompt_hand_overs()
+    b = build_mod._prompt_hand_overs()
+    a.__enter__()
+    assert sys.getswitchinterval() == min(before, 0.0005)
+    b.__enter__()
+    a.__exit__(None, None, None)  # the first one ends while the second still runs
+    assert sys.getswitchinterval() == min(before, 0.0005)
+    b.__exit__(None, None, None)
+    assert sys.getswitchinterval() == before
+    with pytest.raises(RuntimeError), build_mod._prompt_hand_overs():
+        raise RuntimeError("build failed")
+    assert sys.getswitchinterval() == before
+
+
 def test_shared_map_error_waits_for_the_items_queued_at_the_worker() -> None:
     import concurrent.futures as cf
     import threading
