@@ -512,6 +512,10 @@ def _tags_table(tags: list[ScenarioTag]) -> pa.Table:
 # --------------------------------------------------------------------------------------------
 
 
+# the files of a stored log that its vector map is read from (LogReader.map)
+MAP_FILES = ("lanes.parquet", "crosswalks.parquet", "stop_lines.parquet", "areas.parquet", "drivable.parquet")
+
+
 class LogReader:
     """Lazy view of one stored log: each part is read on first access and cached.
 
@@ -654,6 +658,12 @@ class LogReader:
             **{f: dense(f, np.float64) for f in AGENT_STATE_FIELDS},
             valid=dense("valid", np.bool_),
         )
+
+    def map_file_digests(self) -> list[str | None]:
+        """The manifest's sha256 of each file :attr:`map` is read from (:data:`MAP_FILES`, None
+        where it lists none): what the map's content depends on, known without reading it."""
+        files = self.manifest.get("files", {})
+        return [files.get(n, {}).get("sha256") for n in MAP_FILES]
 
     @functools.cached_property
     def map(self) -> VectorMap:

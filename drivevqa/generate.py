@@ -97,14 +97,6 @@ def camera_order(available: Sequence[str], wanted: Sequence[str]) -> list[str]:
 
 
 KEYFRAMES_EXTRA = "drivevqa_keyframes_ns"
-# the store files a log's map is read from (drivecore.store.LogReader.map)
-_MAP_FILES = (
-    "lanes.parquet",
-    "crosswalks.parquet",
-    "stop_lines.parquet",
-    "areas.parquet",
-    "drivable.parquet",
-)
 
 
 class _Fields(dict):  # type: ignore[type-arg]
@@ -189,8 +181,7 @@ def log_candidates(reader: Any, cfg: DriveVQAConfig, templates: TemplateSet | No
     # the log's map index: shared with the logs of the same map this process described before
     # (the same content: the same answers), so a town's index is built once
     if not reader.map.is_empty:
-        files = getattr(reader, "manifest", {}).get("files", {})
-        digests = [files.get(n, {}).get("sha256") for n in _MAP_FILES]
+        digests = getattr(reader, "map_file_digests", list)()  # a store reader's; else no key
         map_index(reader.map, map_content_key(digests, reader.map))
     # the current lanes the descriptions will ask for, in one batch (no result changes)
     prefetch_lanes(reader, times)

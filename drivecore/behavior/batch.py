@@ -70,6 +70,12 @@ _INDICATOR_CFG = MetaActionConfig(
 )
 
 
+def _heading_change(yaw: np.ndarray) -> np.ndarray:
+    """Per row of ``yaw`` (rad, one window per row): the sum of its wrapped step-to-step
+    changes, as the per-sample functions sum one window's."""
+    return (np.mod(np.diff(yaw, axis=1) + np.pi, 2 * np.pi) - np.pi).sum(axis=1)
+
+
 class SampleBatch:
     """The behaviour facts of ``source`` at ``times_ns`` (the log's sample times), computed for
     all of them at once; each method equals the per-sample function of the same name at any
@@ -207,7 +213,7 @@ class SampleBatch:
         v_now, v_end = v[:, 0], v[:, min(steps(cfg.speed_horizon_s), last)]
         kd = min(steps(cfg.direction_horizon_s), last)
         yaw = self._yaw[:, _C : _C + kd + 1]
-        dpsi = (np.mod(np.diff(yaw, axis=1) + np.pi, 2 * np.pi) - np.pi).sum(axis=1)
+        dpsi = _heading_change(yaw)
         if kd > 0:
             lx, ly = self._lx[:, _C : _C + kd + 1], self._ly[:, _C : _C + kd + 1]
             path_len = np.hypot(np.diff(lx, axis=1), np.diff(ly, axis=1)).sum(axis=1)
@@ -264,7 +270,7 @@ class SampleBatch:
         a, b = _C - h, _C + h  # the +-0.2 s span (the (1 s, 8 s) window is complete)
         dt = (b - a) / RATE_HZ
         yaw = self._yaw[:, a : b + 1]
-        dyaw = (np.mod(np.diff(yaw, axis=1) + np.pi, 2 * np.pi) - np.pi).sum(axis=1)
+        dyaw = _heading_change(yaw)
         yaw_rate = dyaw / dt
         seg = np.hypot(np.diff(self._x[:, a : b + 1], axis=1), np.diff(self._y[:, a : b + 1], axis=1))
         speed_d = seg.sum(axis=1) / dt
@@ -386,9 +392,4 @@ class SampleBatch:
         return LeadStates(self.source.agents, self.times)
 
 
-def sample_batch(source: LogLike, times_ns: Sequence[int]) -> SampleBatch:
-    """A :class:`SampleBatch` of ``source`` at ``times_ns``."""
-    return SampleBatch(source, times_ns)
-
-
-__all__ = ["SampleBatch", "sample_batch"]
+__all__ = ["SampleBatch"]

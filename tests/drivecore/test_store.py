@@ -332,3 +332,16 @@ def test_store_of_sha256_image_ids_still_reads_and_verifies(tmp_path: Path) -> N
     (folder / "images.bin").write_bytes(bytes(bad))
     with pytest.raises(StoreError, match="images.bin"):
         SceneStore(tmp_path).open(log.log_id).verify()
+
+
+def test_map_file_digests_are_the_manifest_entries_of_the_map_files(tmp_path: Path) -> None:
+    from drivecore.store import MAP_FILES
+
+    log = straight_road_log(n_steps=10)
+    SceneStore(tmp_path).write(log)
+    r = SceneStore(tmp_path).open(log.log_id)
+    files = r.manifest["files"]
+    assert r.map_file_digests() == [files[n]["sha256"] for n in MAP_FILES]
+    assert all(len(d) == 64 for d in r.map_file_digests())  # every map file listed
+    del r.manifest["files"]["lanes.parquet"]
+    assert r.map_file_digests()[0] is None
