@@ -242,6 +242,13 @@ def _write_parquet_unsynced(tmp: Path, table: pa.Table, *, sync: bool = False, *
     return hs.size, hs.sha256.hexdigest()
 
 
+def _write_image_part(tmp: Path, table: pa.Table) -> dict[str, Any]:
+    """Write a log's image part ``table`` as the unsynced temp file ``tmp``; its marker entry
+    (size in bytes and sha256)."""
+    size, digest = _write_parquet_unsynced(tmp, table, **_image_parquet_kw())
+    return {"bytes": size, "sha256": digest}
+
+
 def _hash_while_writing(path: Path, buf: mmap.mmap, n: int, sync: bool) -> str:
     """Write the first ``n`` bytes of ``buf`` as ``path`` (:func:`write_whole_file`) and return
     their sha256 hex. Both release the GIL: the file is written on a short-lived thread while
@@ -743,6 +750,7 @@ class DatasetWriter:
         # where a commit sends its pending seal (None: sealed at once; see deferred_commits)
         self._seal_to: Callable[[dict[str, Any]], None] | None = None
         self._sealer: tuple[cf.ThreadPoolExecutor, list[cf.Future[None]]] | None = None
+        self._image_seal: cf.Future[None] | None = None  # the last queued seal holding image bytes
         self._part_cache: dict[str, pa.Table] = {}  # finalize's rows parts, key -> table
         # the rows parts this writer committed, kept for finalize (key -> (file bytes, table)):
         # the merge then reads only the parts other processes wrote
@@ -934,15 +942,19 @@ class DatasetWriter:
         rows_data = _table_bytes(table, **_PART_KW)
         _write_rows_part(self._logs_dir / f"{key}.rows.parquet", rows_data)
         self._keep_committed_rows(key, rows_data, table)
-        files = {"rows": {"bytes": rows_data.size}}
+        files: dict[str, dict[str, Any]] = {"rows": {"bytes": rows_data.size}}
         images_tmp = None
+        # the image part's encoding, hash and write are left to this process's seal thread
+        # (deferred_commits): all three release the GIL, so on one core they overlap the next
+        # log's Python work; a seal handed to another process gets the part written here
+        encode_later = bool(ims) and self._sealer is not None and self._seal_to == self.seal_later
         if ims:
             # Written once, already in its final form: the merge links it into images/ (no copy).
             # Under a temp name until sealed (fsynced, renamed), which may happen later.
             tmp = self._logs_dir / f".tmp-{key}.images.parquet.{os.getpid()}"
-            size, digest = _write_parquet_unsynced(tmp, img_table, **_image_parquet_kw())
             images_tmp = str(tmp)
-            files["images"] = {"bytes": size, "sha256": digest}
+            if not encode_later:
+                files["images"] = _write_image_part(tmp, img_table)
         marker = {
             "log_id": log_id,
             "split": split,
@@ -955,7 +967,9 @@ class DatasetWriter:
         }
         if shared:
             marker["shared_images"] = shared
-        pending = {"key": key, "images_tmp": images_tmp, "marker": marker}
+        pending: dict[str, Any] = {"key": key, "images_tmp": images_tmp, "marker": marker}
+        if encode_later:
+            pending["images_table"] = img_table  # in-process only: never handed over
         if self._seal_to is None:
             self.seal_log(pending)
         else:
@@ -982,7 +996,9 @@ class DatasetWriter:
         parts. ``pending`` is what a commit inside :meth:`handed_over_commits` gave (a plain,
         picklable dict): any writer of the same dataset folder may seal it, e.g. the process
         that started the worker which wrote the log. Until it is sealed the log does not exist
-        (:meth:`has_log` is False); a crash before leaves only parts a rerun overwrites."""
+        (:meth:`has_log` is False); a crash before leaves only parts a rerun overwrites.
+        A commit inside :meth:`deferred_commits` leaves its image part to be written here too
+        (``images_table``, never in a handed-over seal)."""
         if self._complete_logs is not None:
             return
         key = str(pending["key"])
@@ -992,6 +1008,10 @@ class DatasetWriter:
                 self._logs_dir / f"{key}.json", f"seal of log {marker['log_id']!r} under another key"
             )
         tmp = pending.get("images_tmp")
+        table = pending.get("images_table")
+        if tmp is not None and table is not None:
+            # a deferred image part (_commit_log): encoded here, then synced
+            marker["files"]["images"] = _write_image_part(Path(tmp), table)
         if tmp is not None:
             _fsync_path(tmp)
             os.replace(tmp, self._logs_dir / f"{key}.images.parquet")
@@ -1017,7 +1037,7 @@ class DatasetWriter:
             yield
         finally:
             self._seal_to = prev
-            self._sealer = None
+            self._sealer = self._image_seal = None
             ex.shutdown(wait=True)
         for f in futs:  # reached only when the block did not raise
             f.result()
@@ -1039,7 +1059,15 @@ class DatasetWriter:
         for f in futs:
             if f.done() and f.exception() is not None:
                 f.result()
-        futs.append(ex.submit(self.seal_log, dict(pending)))
+        holds_images = "images_table" in pending
+        if holds_images and self._image_seal is not None:
+            # a deferred image part holds its log's image bytes until sealed: the previous one
+            # is waited for first, so at most one log's bytes are held besides the caller's
+            self._image_seal.result()
+        fut = ex.submit(self.seal_log, dict(pending))
+        futs.append(fut)
+        if holds_images:
+            self._image_seal = fut
 
     @contextlib.contextmanager
     def handed_over_commits(self) -> Iterator[list[dict[str, Any]]]:

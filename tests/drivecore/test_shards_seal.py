@@ -135,6 +135,102 @@ def test_a_failing_seal_is_raised_and_leaves_the_log_unwritten(
     assert not (tmp_path / "ds" / ".parts" / "logs" / f"{w._key('log-001')}.json").exists()
 
 
+def test_deferred_commits_encode_image_parts_on_the_seal_thread(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, reference: dict[str, bytes]
+) -> None:
+    """Inside deferred_commits a commit leaves its image part to the seal thread (it overlaps
+    the caller's next log); a plain commit and a handed-over one write it themselves."""
+    import threading
+
+    real = wmod._write_image_part
+    where: list[str] = []
+
+    def spy(tmp: Path, table: Any) -> Any:
+        where.append(threading.current_thread().name)
+        return real(tmp, table)
+
+    monkeypatch.setattr(wmod, "_write_image_part", spy)
+    w = make_writer(tmp_path / "ds")
+    with w.deferred_commits():
+        for i in range(8):
+            _add(w, i)
+    assert len(where) == 8 and all(n.startswith("seal-logs") for n in where)
+    w.finalize()
+    assert files_of(tmp_path / "ds") == reference
+    where.clear()
+    plain = make_writer(tmp_path / "plain")
+    _add(plain, 0)
+    with plain.handed_over_commits():
+        _add(plain, 1)
+    assert where == [threading.current_thread().name] * 2
+
+
+def test_deferred_image_parts_wait_for_a_slow_disk(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, reference: dict[str, bytes]
+) -> None:
+    """A queued image part holds its log's image bytes: when the seal thread is the slower side
+    a commit waits for the previous part, so at most one is held besides the caller's."""
+    import threading
+    import time
+
+    real = wmod._write_image_part
+    real_later = wmod.DatasetWriter.seal_later
+    lock = threading.Lock()
+    held = {"now": 0, "max": 0}
+
+    def slow(tmp: Path, table: Any) -> Any:
+        time.sleep(0.03)  # a slow disk
+        out = real(tmp, table)
+        with lock:
+            held["now"] -= 1
+        return out
+
+    def later(self: Any, pending: Any) -> None:
+        real_later(self, pending)
+        if "images_table" in pending:
+            with lock:
+                held["now"] += 1
+                held["max"] = max(held["max"], held["now"])
+
+    monkeypatch.setattr(wmod, "_write_image_part", slow)
+    monkeypatch.setattr(wmod.DatasetWriter, "seal_later", later)
+    w = make_writer(tmp_path / "ds")
+    with w.deferred_commits():
+        for i in range(8):
+            _add(w, i)
+    assert held == {"now": 0, "max": 1}
+    w.finalize()
+    assert files_of(tmp_path / "ds") == reference
+
+
+def test_a_failing_deferred_image_part_is_raised_and_leaves_the_log_unwritten(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, reference: dict[str, bytes]
+) -> None:
+    real = wmod._write_image_part
+    calls = {"n": 0}
+
+    def encode(tmp: Path, table: Any) -> Any:
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise OSError(28, "No space left on device")
+        return real(tmp, table)
+
+    monkeypatch.setattr(wmod, "_write_image_part", encode)
+    w = make_writer(tmp_path / "ds")
+    with pytest.raises(OSError, match="No space"), w.deferred_commits():
+        for i in range(3):
+            _add(w, i)
+    assert w.has_log("log-000") and not w.has_log("log-001")
+    assert not (tmp_path / "ds" / ".parts" / "logs" / f"{w._key('log-001')}.json").exists()
+    # the rerun redoes the missing logs
+    w2 = make_writer(tmp_path / "ds")
+    for i in range(8):
+        if not w2.has_log(f"log-{i:03d}"):
+            _add(w2, i)
+    w2.finalize()
+    assert files_of(tmp_path / "ds") == reference
+
+
 def test_a_seal_under_a_foreign_key_is_refused(tmp_path: Path) -> None:
     w = make_writer(tmp_path / "ds")
     with w.handed_over_commits() as pending:
