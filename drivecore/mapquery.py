@@ -14,6 +14,7 @@ from __future__ import annotations
 import hashlib
 import weakref
 from dataclasses import dataclass
+from itertools import accumulate
 
 import numpy as np
 import shapely
@@ -158,8 +159,11 @@ class MapIndex:
             if ln.lane_group_id:
                 self._groups.setdefault(ln.lane_group_id, []).append(ln)
         self._dense: dict[int, LaneDense] = {}
-        # per resampled lane: its segments' starts, vectors, squared lengths and lengths
-        self._segs: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
+        # per resampled lane, of its segments: the starts' x and y, the vectors' x and y, the
+        # squared lengths and the lengths
+        self._segs: dict[int, tuple[np.ndarray, ...]] = {}
+        # the same columns of each lane's own centreline (the current lane's heading error)
+        self._centre_segs: dict[int, tuple[np.ndarray, ...]] = {}
         self._widths: dict[int, float] = {}
         # current_lane answers per exact pose: samples of a log query the same 10 Hz poses
         # again and again (lane changes over each 8 s future, lane position, route path)
@@ -241,12 +245,15 @@ class MapIndex:
             c = self.dense(i).center
             a, ab = c[:-1], c[1:] - c[:-1]
             l2 = np.maximum((ab**2).sum(-1), 1e-12)
-            got = self._segs[i] = (a, ab, l2, np.sqrt(l2))
-        a, ab, l2, seg_len = got
-        p = np.array([x, y], np.float64)
-        u = np.clip(((p - a) * ab).sum(-1) / l2, 0.0, 1.0)
-        foot = a + u[:, None] * ab
-        k = int(np.argmin(np.hypot(*(p - foot).T)))
+            # the coordinates as contiguous columns: the point's arithmetic below is then on
+            # 1-D arrays, elementwise the (N, 2) form's (a row sum of two values is their sum)
+            cols = tuple(np.ascontiguousarray(v) for v in (a[:, 0], a[:, 1], ab[:, 0], ab[:, 1]))
+            got = self._segs[i] = (*cols, l2, np.sqrt(l2))
+        ax, ay, bx, by, l2, seg_len = got
+        # np.clip(v, 0, 1) as maximum then minimum with the bounds first: the same values,
+        # signed zeros and NaN included, without clip's Python-level dispatch
+        u = np.minimum(1.0, np.maximum(0.0, ((x - ax) * bx + (y - ay) * by) / l2))
+        k = int(np.argmin(np.hypot(x - (ax + u * bx), y - (ay + u * by))))
         return float(self.dense(i).s[k] + u[k] * seg_len[k])
 
     def width(self, i: int) -> float:
@@ -373,14 +380,21 @@ class MapIndex:
         return None
 
     def _heading_error_dist(self, i: int, x: float, y: float, yaw: float) -> tuple[float, float]:
-        c = self.lanes[i].centerline
-        a, b = c[:-1], c[1:]
-        ab = b - a
-        l2 = np.maximum((ab**2).sum(-1), 1e-12)
-        u = np.clip(((x - a[:, 0]) * ab[:, 0] + (y - a[:, 1]) * ab[:, 1]) / l2, 0.0, 1.0)
-        d = np.hypot(a[:, 0] + u * ab[:, 0] - x, a[:, 1] + u * ab[:, 1] - y)
+        """The heading error (rad) of ``yaw`` to the nearest segment of lane ``i``'s centreline
+        and the distance (m) of (x, y) to that segment."""
+        got = self._centre_segs.get(i)
+        if got is None:
+            c = self.lanes[i].centerline
+            a, ab = c[:-1], c[1:] - c[:-1]
+            l2 = np.maximum((ab**2).sum(-1), 1e-12)
+            cols = tuple(np.ascontiguousarray(v) for v in (a[:, 0], a[:, 1], ab[:, 0], ab[:, 1]))
+            got = self._centre_segs[i] = (*cols, l2)
+        ax, ay, bx, by, l2 = got
+        # np.clip(v, 0, 1) as in _dense_s_of: the same values
+        u = np.minimum(1.0, np.maximum(0.0, ((x - ax) * bx + (y - ay) * by) / l2))
+        d = np.hypot(ax + u * bx - x, ay + u * by - y)
         seg = int(np.argmin(d))
-        h = np.arctan2(ab[seg, 1], ab[seg, 0])
+        h = np.arctan2(by[seg], bx[seg])
         return abs(float(wrap_angle(h - yaw))), float(d[seg])
 
     def _heading_error(self, i: int, x: float, y: float, yaw: float) -> float:
@@ -545,8 +559,9 @@ class MapIndex:
             ids.append(self.ids[i])
             total += float(d.s[-1])
         xy = np.concatenate(chunks)
-        s = arc_length(xy)
-        bounds = np.cumsum([len(c) for c in chunks])
+        step = xy[1:] - xy[:-1]  # arc_length(xy), its np.diff inline
+        s = np.concatenate([[0.0], np.cumsum(np.hypot(step[:, 0], step[:, 1]))])
+        bounds = list(accumulate(len(c) for c in chunks))  # the chunks' ends (as a cumsum)
         spans: list[tuple[float, float]] = []
         for k in range(len(chunks)):
             a = 0.0 if k == 0 else float(s[bounds[k - 1] - 1])
@@ -559,7 +574,7 @@ class MapIndex:
             # = arc_length(xy): the cumulative sum is sequential, so its first n values are the
             # ones already at hand and the last adds the one new step
             step = xy[n] - xy[n - 1]
-            s = np.append(s[:n], s[n - 1] + np.hypot(step[0], step[1]))
+            s = np.concatenate([s[:n], [s[n - 1] + np.hypot(step[0], step[1])]])
             keep = [k for k, (a, _) in enumerate(spans) if a < max_length_m or k == 0]
             spans = [(spans[k][0], min(spans[k][1], max_length_m)) for k in keep]
             ids = [ids[k] for k in keep]
@@ -650,6 +665,13 @@ def map_index(vmap: VectorMap, content_key: str | None = None) -> MapIndex:
             _BY_CONTENT[content_key] = got
         _CACHE[vmap] = got
     return got
+
+
+def clear_map_indexes() -> None:
+    """Forget every map index built in this process (:func:`map_index`'s caches): the next map
+    of each content builds its index again (a benchmark's cold start; answers never change)."""
+    _CACHE.clear()
+    _BY_CONTENT.clear()
 
 
 def map_content_key(file_digests: list[str | None], vmap: VectorMap) -> str | None:

@@ -514,6 +514,45 @@ def _tags_table(tags: list[ScenarioTag]) -> pa.Table:
 
 # the files of a stored log that its vector map is read from (LogReader.map)
 MAP_FILES = ("lanes.parquet", "crosswalks.parquet", "stop_lines.parquet", "areas.parquet", "drivable.parquet")
+# maps read in this process by their files' sha256 (the last few kept): the logs of one town list
+# the same map files, and copying a map read before costs a fraction of reading it again
+_MAPS: dict[tuple[str, ...], VectorMap] = {}
+_MAX_MAPS = 4
+_MAP_LOCK = threading.Lock()
+_LANE_LISTS = ("successors", "predecessors", "stop_line_ids")  # a lane's list fields
+
+
+def clear_map_cache() -> None:
+    """Forget the maps kept by :attr:`LogReader.map` in this process: the next log of each
+    town reads its map files again (a benchmark's cold start; nothing else needs it)."""
+    with _MAP_LOCK:
+        _MAPS.clear()
+
+
+def _copied(obj: Any, arrays: tuple[str, ...], lists: tuple[str, ...]) -> Any:
+    """A shallow copy of map element ``obj`` (without running its validation again: its values
+    were validated when read) whose ``arrays`` (numpy arrays or None) and ``lists`` are copies."""
+    out = object.__new__(type(obj))
+    d = out.__dict__
+    d.update(obj.__dict__)
+    for f in arrays:
+        a = d[f]
+        if a is not None:
+            d[f] = a.copy()  # C-contiguous and writable, as the read's arrays
+    for f in lists:
+        d[f] = list(d[f])
+    return out
+
+
+def _copy_map(vmap: VectorMap) -> VectorMap:
+    """A copy of a read map that shares nothing mutable with it (the same values and types)."""
+    return VectorMap(
+        [_copied(ln, ("centerline", "left_boundary", "right_boundary"), _LANE_LISTS) for ln in vmap.lanes],
+        [_copied(c, ("polygon",), ()) for c in vmap.crosswalks],
+        [_copied(s, ("polygon",), ("lane_ids",)) for s in vmap.stop_lines],
+        [_copied(a, ("polygon",), ()) for a in vmap.areas],
+        [p.copy() for p in vmap.drivable_area],
+    )
 
 
 class LogReader:
@@ -667,6 +706,44 @@ class LogReader:
 
     @functools.cached_property
     def map(self) -> VectorMap:
+        """The log's vector map: read from its tables, or, where a log read before in this
+        process listed map files of the same sha256 (the logs of one town), a copy of that
+        map (the same values, types and array layout; every array, list and object the log's
+        own, as a read gives). The files are still checked to be there with their listed size;
+        where they are not, they are read (and fail as a read does)."""
+        key = self._map_key()
+        if key is None:
+            return self._read_map()
+        with _MAP_LOCK:
+            pristine = _MAPS.get(key)
+        if pristine is None:
+            pristine = self._read_map()
+            with _MAP_LOCK:
+                if key not in _MAPS and len(_MAPS) >= _MAX_MAPS:
+                    _MAPS.pop(next(iter(_MAPS)))
+                _MAPS[key] = pristine
+        # the kept map is never handed out, so no reader's change to its own map reaches it
+        return _copy_map(pristine)
+
+    def _map_key(self) -> tuple[str, ...] | None:
+        """The map's key in the process-wide map cache: the manifest's sha256 of every map
+        file, when it lists them all and they are present with their listed size."""
+        files = self.manifest.get("files", {})
+        key = []
+        for name in MAP_FILES:
+            info = files.get(name, {})
+            digest, size = info.get("sha256"), info.get("bytes")
+            if digest is None or size is None:
+                return None
+            try:
+                if (self.folder / name).stat().st_size != size:
+                    return None
+            except OSError:
+                return None
+            key.append(str(digest))
+        return tuple(key)
+
+    def _read_map(self) -> VectorMap:
         # column by column (the polylines as slices of one array per column, the other columns
         # as Python lists), not row dicts: the same values as ``to_pylist`` rows give
         t = self._table("lanes.parquet")

@@ -196,6 +196,7 @@ def log_candidates(reader: Any, cfg: DriveVQAConfig, templates: TemplateSet | No
     n_map_templates = sum(1 for tpl in ts.templates if tpl.map_required)
     # the fields any template needs, in first-use order: asked once per sample, not per template
     needed = list(dict.fromkeys(n for tpl in ts.templates for n in tpl.needs))
+    plan = [(tpl, tpl.map_required, frozenset(tpl.needs)) for tpl in ts.templates]
     for k, t in enumerate(times):
         # images first: a sample without its images is never described (cheap, and the skip
         # counts below then only count samples that exist)
@@ -206,11 +207,12 @@ def log_candidates(reader: Any, cfg: DriveVQAConfig, templates: TemplateSet | No
         if not have:
             counts["samples_text_only"] += 1
         d = describe(reader, t, cfg.instruction_source, batch)
-        avail = {n: d.available(n) for n in needed}
+        # a template is usable when none of its fields is unavailable (each field asked once)
+        unavailable = {n for n in needed if not d.available(n)}
         usable = [
             tpl
-            for tpl in ts.templates
-            if (d.has_map or not tpl.map_required) and all(avail[n] for n in tpl.needs)
+            for tpl, map_required, needs in plan
+            if (d.has_map or not map_required) and unavailable.isdisjoint(needs)
         ]  # = [tpl for tpl in ts.templates if _supported(tpl, d)]
         counts["map_templates_skipped"] += 0 if d.has_map else n_map_templates
         if d.incomplete:

@@ -225,7 +225,9 @@ def project_points(poly: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.nd
     cum = np.concatenate([[0.0], np.cumsum(seg_len)])[:-1]
     ap = pts[:, None, :] - a[None, :, :]
     u = (ap * ab[None]).sum(-1) / seg_len[None] ** 2
-    uc = np.clip(u, 0.0, 1.0)
+    # np.clip(u, 0, 1) as maximum then minimum with the bounds first: the same values (signed
+    # zeros and NaN included), without clip's Python-level dispatch
+    uc = np.minimum(1.0, np.maximum(0.0, u))
     # let the first/last segment extend so points before/after the path get s < 0 / s > L
     uc[:, 0] = np.minimum(u[:, 0], 1.0)
     uc[:, -1] = np.maximum(u[:, -1], 0.0) if len(seg_len) > 1 else u[:, -1]

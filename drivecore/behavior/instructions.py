@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivecore.behavior.common import centre_of, window_view
-from drivecore.geometry import SE2, headings, resample_polyline
+from drivecore.geometry import SE2
 from drivecore.mapquery import map_index
 from drivecore.samples import LogLike
 
@@ -68,7 +68,8 @@ def _segments(
     if not len(p):
         return [], 0.0
     xy = np.concatenate([[[0.0, 0.0]], p[:, :2]])
-    ds = np.hypot(*np.diff(xy, axis=0).T)
+    d = xy[1:] - xy[:-1]  # np.diff's subtraction, without its Python-level wrapper
+    ds = np.hypot(d[:, 0], d[:, 1])
     length = float(ds.sum())
     if drop_stop and length < min_path_m:
         return [InstructionSegment("stop", 0.0)], length
@@ -152,10 +153,23 @@ def _route_poses_at(source: LogLike, pose: SE2, max_length_m: float, spacing_m: 
     if path is None or path.length_m < spacing_m:
         return np.zeros((0, 3))
     n = int(path.length_m // spacing_m) + 1
-    pts = resample_polyline(path.xy, n)
+    pts = _resampled(path.xy, path.s, n)
     local = pose.apply_inverse(pts)
-    h = headings(local)
-    return np.concatenate([local, h[:, None]], -1)[1:]
+    d = local[1:] - local[:-1]  # headings(local) (n >= 2 points): np.diff's subtraction inline
+    h = np.arctan2(d[:, 1], d[:, 0])
+    return np.concatenate([local, np.concatenate([h, h[-1:]])[:, None]], -1)[1:]
+
+
+def _resampled(xy: np.ndarray, s: np.ndarray, n: int) -> np.ndarray:
+    """``resample_polyline(xy, n)`` of an (N >= 2, 2) path of positive length whose arc length
+    ``s`` (m, ``arc_length(xy)``: a :class:`~drivecore.mapquery.PathAhead`'s ``s``) is known:
+    the same steps without measuring the path again."""
+    if n <= 0:
+        raise ValueError("n must be positive")  # as resample_polyline (a negative spacing)
+    keep = np.concatenate([[True], (s[1:] - s[:-1]) > 0])
+    s, xy = s[keep], xy[keep]
+    t = np.linspace(0.0, s[-1], n)
+    return np.stack([np.interp(t, s, xy[:, 0]), np.interp(t, s, xy[:, 1])], axis=-1)
 
 
 def route_instructions(source: LogLike, t_ns: int, max_length_m: float = 120.0, **kw: float) -> Instructions:

@@ -96,7 +96,10 @@ def lead_vehicle(
     if not len(near):
         return None
     s, lat = project_points(path_xy, np.stack([xo[near], yo[near]], -1))
-    path_len = float(np.hypot(*np.diff(path_xy, axis=0).T).sum())
+    # the path's steps once (np.diff's subtraction), for its length and its cumulative length
+    d = path_xy[1:] - path_xy[:-1]
+    steps = np.hypot(d[:, 0], d[:, 1])
+    path_len = float(steps.sum())
     inside = (s > 0) & (s <= path_len) & (np.abs(lat) <= max_lateral_m)
     if not inside.any():
         return None
@@ -105,8 +108,8 @@ def lead_vehicle(
     cand = sorted((float(s[j]), ag.ids[int(rows[near[j]])], int(near[j])) for j in np.flatnonzero(inside))
     d, aid, k = cand[0]
     a = int(rows[k])
-    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path_xy, axis=0).T))])
-    seg = int(np.clip(int(np.searchsorted(cum, d)) - 1, 0, len(path_xy) - 2))
+    cum = np.concatenate([[0.0], np.cumsum(steps)])
+    seg = min(max(int(np.searchsorted(cum, d)) - 1, 0), len(path_xy) - 2)  # np.clip of ints
     tangent = path_xy[seg + 1] - path_xy[seg]
     tangent = tangent / max(float(np.hypot(*tangent)), 1e-9)
     kk = okk[k]

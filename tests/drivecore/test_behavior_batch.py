@@ -8,6 +8,7 @@ timeline and times off the prefetched set."""
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -223,20 +224,26 @@ def test_ego_state_without_lane_and_crosswalk_keeps_every_other_field() -> None:
     assert seen_cw > 0
 
 
-def test_trimmed_path_arc_length_is_the_arc_length_of_its_points() -> None:
-    """``path_ahead`` extends the arc length it has by the one new step where it trims the
-    path at ``max_length_m`` (instead of summing the path again): the same numbers."""
-    n_trimmed = 0
+def paths_ahead(lengths: tuple[float, ...]) -> Iterator[tuple[float, PathAhead]]:
+    """(max length m, path) of every ``path_ahead`` from the ego at the test logs' sample times
+    with a valid pose, for each of ``lengths``."""
     for log in [lg for lg in _logs() if not lg.map.is_empty]:
         index = map_index(log.map)
         for t in _times(log):
             if not _valid_now(log, t):
                 continue
             w = window_view(log, t, 0.0, 0.0)
-            for length in (120.0, 33.3, 7.0, 0.5):
+            for length in lengths:
                 p = index.path_ahead(w.pose.x, w.pose.y, w.pose.yaw, log.route, length)
-                if p is None:
-                    continue
-                assert _bits(p.s) == _bits(arc_length(p.xy))
-                n_trimmed += bool(abs(p.length_m - length) < 1e-9)
+                if p is not None:
+                    yield length, p
+
+
+def test_trimmed_path_arc_length_is_the_arc_length_of_its_points() -> None:
+    """``path_ahead`` extends the arc length it has by the one new step where it trims the
+    path at ``max_length_m`` (instead of summing the path again): the same numbers."""
+    n_trimmed = 0
+    for length, p in paths_ahead((120.0, 33.3, 7.0, 0.5)):
+        assert _bits(p.s) == _bits(arc_length(p.xy))
+        n_trimmed += bool(abs(p.length_m - length) < 1e-9)
     assert n_trimmed > 50
