@@ -23,7 +23,10 @@ fsync: the fastest write there is; a new file each time, the previous one delete
 the build's output folder is). Traffic lights are left out because the build does not
 read them (``drivecore.behavior`` never touches them), so the floor reads no more than a
 build has to. A build cannot do less than this: its answers come from those tables, and a
-dataset that passes its images through holds a copy of every image's bytes.
+dataset that passes its images through holds a copy of every image's bytes. The map is read
+through the same process-wide cache as the build's (:attr:`LogReader.map`: the logs of one town
+read its files once, the others get a copy), and every timed run, floor and builds alike,
+starts with that cache and the map indexes empty (:func:`cold_maps`), as a CLI build does.
 
 The two narrower floors of earlier runs are kept beside it as reference rows, so old figures
 stay comparable: "reads only" opens the image index and reads the used images into memory
@@ -51,8 +54,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import pyarrow.parquet as pq  # noqa: E402
 
 from bench._common import table, write_json  # noqa: E402
+from drivecore.mapquery import clear_map_indexes  # noqa: E402
 from drivecore.samples import SampleConfig, sample_times  # noqa: E402
-from drivecore.store import SceneStore  # noqa: E402
+from drivecore.store import SceneStore, clear_map_cache  # noqa: E402
 from drivevqa.build import build  # noqa: E402
 from drivevqa.generate import DriveVQAConfig  # noqa: E402
 
@@ -140,6 +144,16 @@ def floor(
     return n
 
 
+def cold_maps() -> None:
+    """Forget the maps and map indexes this process kept from earlier runs (untimed, before
+    every timed run): each run then reads and indexes a town's map once, as a CLI build (one
+    process) does, and as the pool worker of a 2-worker build (a fresh process) does anyway.
+    Kept warm, they would spare the floor and the 1-worker build that work in every repeat
+    after the first, but not the worker, which made the 2-worker build look slower than it is."""
+    clear_map_cache()
+    clear_map_indexes()
+
+
 def cpu_seconds() -> float:
     """CPU seconds (user + system) used so far by this process and every process it started,
     the pool's workers included: they are forked by the forkserver (a child of this process),
@@ -204,11 +218,14 @@ def main() -> None:
         used = used_images(tmp / "warm")
         sink = tmp / "floor-images.bin"
         n_bytes = floor(store, used, sink=sink)
+
         # a new file each time, as the build writes new files: the previous copy is deleted
         # untimed (as the build's output folder is), not truncated inside the timed write
-        t_floor, c_floor, _ = timed(
-            lambda: floor(store, used, sink=sink), a.repeats, setup=lambda: sink.unlink(missing_ok=True)
-        )
+        def floor_setup() -> None:
+            sink.unlink(missing_ok=True)
+            cold_maps()
+
+        t_floor, c_floor, _ = timed(lambda: floor(store, used, sink=sink), a.repeats, setup=floor_setup)
         rows = [
             {
                 "run": "floor (store tables + index, images read and written)",
@@ -220,8 +237,8 @@ def main() -> None:
             }
         ]
         # the narrower floors of earlier runs, for comparison with their figures
-        t_reads, c_reads, _ = timed(lambda: floor(store, used, tables=False), a.repeats)
-        t_tab, c_tab, _ = timed(lambda: floor(store, used), a.repeats)
+        t_reads, c_reads, _ = timed(lambda: floor(store, used, tables=False), a.repeats, setup=cold_maps)
+        t_tab, c_tab, _ = timed(lambda: floor(store, used), a.repeats, setup=cold_maps)
         for label, t, c in (
             ("reference: index + image reads only (old floor)", t_reads, c_reads),
             ("reference: log tables + index + image reads", t_tab, c_tab),
@@ -243,6 +260,7 @@ def main() -> None:
             for wk in (1, 2):
                 out = tmp / f"out-{wk}"
                 shutil.rmtree(out, ignore_errors=True)
+                cold_maps()
                 c0, t0 = cpu_seconds(), time.perf_counter()
                 build([store], out, cfg, workers=wk, progress=False)
                 walls[wk].append(time.perf_counter() - t0)
