@@ -947,7 +947,7 @@ class LogReader:
         view = data.data  # a writable byte view of the buffer
         path = self.folder / "images.bin"
         with open(path, "rb", buffering=0) as f:
-            for (off, n), a in zip(spans, bounds[:-1].tolist()):
+            for off, a, n in _runs_of(spans, bounds[:-1].tolist()):
                 f.seek(off)
                 got = 0
                 while got < n:  # a raw read may return fewer bytes than asked for
@@ -956,6 +956,23 @@ class LogReader:
                         raise StoreError(f"{path}: truncated (image at offset {off})")
                     got += k
         return data, bounds
+
+
+def _runs_of(spans: list[tuple[int, int]], starts: list[int]) -> Iterator[tuple[int, int, int]]:
+    """The reads of :meth:`LogReader.read_images`: (file offset, buffer offset, bytes) of each
+    run of images that follow each other in the file as in the buffer, one read per run. The
+    store appends a log's images in time order, so the cameras of one time, asked for in that
+    order, are one read instead of one per camera."""
+    run: list[int] | None = None
+    for (off, n), a in zip(spans, starts):
+        if run is not None and off == run[0] + run[2] and a == run[1] + run[2]:
+            run[2] += n
+            continue
+        if run is not None:
+            yield run[0], run[1], run[2]
+        run = [off, a, n]
+    if run is not None:
+        yield run[0], run[1], run[2]
 
 
 class SceneStore:

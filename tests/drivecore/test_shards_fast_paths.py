@@ -11,6 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import drivecore.shards.writer as writer_mod
+import drivecore.store as store_mod
 from drivecore.errors import StoreError
 from drivecore.hashing import image_id
 from drivecore.schema import CameraInfo
@@ -221,3 +222,38 @@ def test_fast_canonical_json_is_canonical_json(obj: object) -> None:
             fast_canonical_json(obj)
         return
     assert fast_canonical_json(obj) == want
+
+
+def test_gathered_reads_join_images_adjacent_in_the_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Images that follow each other in ``images.bin`` as in the request are one read; any
+    order, repeats and gaps still give each image's own bytes."""
+    store, images = _store(tmp_path)
+    reader = LogReader(store / "log-000")
+    by_key = {(c, t): b for c, t, b in images[0]}
+    in_file = [(c, t) for c, t, _ in images[0]]  # the order the store appended them
+    reads: list[int] = []
+    real = store_mod._runs_of
+
+    def counting(spans: list, starts: list) -> object:
+        runs = list(real(spans, starts))
+        reads.append(len(runs))
+        return iter(runs)
+
+    monkeypatch.setattr(store_mod, "_runs_of", counting)
+    for refs, n_reads in (
+        (in_file, 1),
+        (in_file[::-1], len(in_file)),
+        (in_file[:2] + in_file[3:], 2),  # a gap
+        ([in_file[0], in_file[0], in_file[1]], 2),  # a repeat starts a new read
+    ):
+        data, bounds = reader.read_images(refs)
+        assert [data[bounds[i] : bounds[i + 1]].tobytes() for i in range(len(refs))] == [
+            by_key[k] for k in refs
+        ]
+        assert reads[-1] == n_reads
+    bin_path = store / "log-000" / "images.bin"
+    bin_path.write_bytes(bin_path.read_bytes()[:-10])
+    with pytest.raises(StoreError, match="truncated"):
+        reader.read_images(in_file)
