@@ -544,7 +544,8 @@ def build(
             mapper(_phase3, jobs)
         else:
             # a log's seal (the fsyncs of its image part and marker: waits for the disk) runs on
-            # a thread of this process while the next log is written (here or in a worker)
+            # a thread of this process while the next log is written (here or in a worker); for
+            # a log written here, so do its image part's encoding and hash (GIL-free work)
             with writer.deferred_commits():
 
                 def write_here(i: int) -> int:
