@@ -17,8 +17,8 @@ read what the build reads from it, through the same :class:`LogReader` API the b
 and copy the image bytes. Per log: ``meta.json`` (meta, cameras, route), the ego, agent, map
 and scenario-tag tables, and the image index (``images.parquet``); then every image the build
 puts into the dataset (the exact (log, camera, t_ns) set of the built dataset's image shards)
-is read with the store's fastest path, the gathered read (:meth:`LogReader.read_images`: one
-read per image straight into one buffer), and written out to one file in a temp folder (no
+is read with the store's fastest path, the gathered read (:meth:`LogReader.read_images`: reads
+straight into one buffer, one per run of images adjacent in the file), and written out to one file in a temp folder (no
 fsync: the fastest write there is; a new file each time, the previous one deleted untimed, as
 the build's output folder is). Traffic lights are left out because the build does not
 read them (``drivecore.behavior`` never touches them), so the floor reads no more than a

@@ -246,12 +246,15 @@ class MapIndex:
             a, ab = c[:-1], c[1:] - c[:-1]
             l2 = np.maximum((ab**2).sum(-1), 1e-12)
             # the coordinates as contiguous columns: the point's arithmetic below is then on
-            # 1-D arrays, elementwise the (N, 2) form's (a row sum of two values is their sum)
+            # 1-D arrays. Its two-term sum may differ from the (N, 2) form's row sum in the sign
+            # of a zero only, which no result depends on (a distance through hypot; s + u * len
+            # with s >= 0)
             cols = tuple(np.ascontiguousarray(v) for v in (a[:, 0], a[:, 1], ab[:, 0], ab[:, 1]))
             got = self._segs[i] = (*cols, l2, np.sqrt(l2))
         ax, ay, bx, by, l2, seg_len = got
-        # np.clip(v, 0, 1) as maximum then minimum with the bounds first: the same values,
-        # signed zeros and NaN included, without clip's Python-level dispatch
+        # np.clip(v, 0, 1) as maximum then minimum with the bounds first, without clip's
+        # Python-level dispatch: the same values (checked bit for bit, NaN and signed zeros
+        # included, with numpy 2 on x86-64; another SIMD path could differ in a zero's sign)
         u = np.minimum(1.0, np.maximum(0.0, ((x - ax) * bx + (y - ay) * by) / l2))
         k = int(np.argmin(np.hypot(x - (ax + u * bx), y - (ay + u * by))))
         return float(self.dense(i).s[k] + u[k] * seg_len[k])

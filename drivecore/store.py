@@ -514,12 +514,12 @@ def _tags_table(tags: list[ScenarioTag]) -> pa.Table:
 
 # the files of a stored log that its vector map is read from (LogReader.map)
 MAP_FILES = ("lanes.parquet", "crosswalks.parquet", "stop_lines.parquet", "areas.parquet", "drivable.parquet")
-# maps read in this process by their files' sha256 (the last few kept): the logs of one town list
-# the same map files, and copying a map read before costs a fraction of reading it again
+# maps read in this process, by the sha256 of their files' bytes (the last 4 distinct ones kept,
+# first in first out; a town's map is a few MB in memory): the logs of one town hold the same map
+# files, and copying a map read before costs a fraction of reading it again
 _MAPS: dict[tuple[str, ...], VectorMap] = {}
 _MAX_MAPS = 4
 _MAP_LOCK = threading.Lock()
-_LANE_LISTS = ("successors", "predecessors", "stop_line_ids")  # a lane's list fields
 
 
 def clear_map_cache() -> None:
@@ -529,28 +529,27 @@ def clear_map_cache() -> None:
         _MAPS.clear()
 
 
-def _copied(obj: Any, arrays: tuple[str, ...], lists: tuple[str, ...]) -> Any:
+def _copied(obj: Any) -> Any:
     """A shallow copy of map element ``obj`` (without running its validation again: its values
-    were validated when read) whose ``arrays`` (numpy arrays or None) and ``lists`` are copies."""
+    were validated when read) whose mutable values (numpy arrays, lists) are copies of their own."""
     out = object.__new__(type(obj))
     d = out.__dict__
-    d.update(obj.__dict__)
-    for f in arrays:
-        a = d[f]
-        if a is not None:
-            d[f] = a.copy()  # C-contiguous and writable, as the read's arrays
-    for f in lists:
-        d[f] = list(d[f])
+    for k, v in obj.__dict__.items():
+        if isinstance(v, np.ndarray):
+            v = v.copy()  # C-contiguous and writable, as the read's arrays
+        elif isinstance(v, list):
+            v = list(v)  # of ids: immutable elements
+        d[k] = v
     return out
 
 
 def _copy_map(vmap: VectorMap) -> VectorMap:
     """A copy of a read map that shares nothing mutable with it (the same values and types)."""
     return VectorMap(
-        [_copied(ln, ("centerline", "left_boundary", "right_boundary"), _LANE_LISTS) for ln in vmap.lanes],
-        [_copied(c, ("polygon",), ()) for c in vmap.crosswalks],
-        [_copied(s, ("polygon",), ("lane_ids",)) for s in vmap.stop_lines],
-        [_copied(a, ("polygon",), ()) for a in vmap.areas],
+        [_copied(ln) for ln in vmap.lanes],
+        [_copied(c) for c in vmap.crosswalks],
+        [_copied(s) for s in vmap.stop_lines],
+        [_copied(a) for a in vmap.areas],
         [p.copy() for p in vmap.drivable_area],
     )
 
@@ -707,10 +706,10 @@ class LogReader:
     @functools.cached_property
     def map(self) -> VectorMap:
         """The log's vector map: read from its tables, or, where a log read before in this
-        process listed map files of the same sha256 (the logs of one town), a copy of that
-        map (the same values, types and array layout; every array, list and object the log's
-        own, as a read gives). The files are still checked to be there with their listed size;
-        where they are not, they are read (and fail as a read does)."""
+        process had map files of the same bytes (the logs of one town; sha256 of the files,
+        not the manifest's word for them), a copy of that map (the same values, types and array
+        layout; every array, list and object the log's own, as a read gives). A missing file
+        is read, and fails as a read does."""
         key = self._map_key()
         if key is None:
             return self._read_map()
@@ -726,22 +725,14 @@ class LogReader:
         return _copy_map(pristine)
 
     def _map_key(self) -> tuple[str, ...] | None:
-        """The map's key in the process-wide map cache: the manifest's sha256 of every map
-        file, when it lists them all and they are present with their listed size."""
-        files = self.manifest.get("files", {})
-        key = []
-        for name in MAP_FILES:
-            info = files.get(name, {})
-            digest, size = info.get("sha256"), info.get("bytes")
-            if digest is None or size is None:
-                return None
-            try:
-                if (self.folder / name).stat().st_size != size:
-                    return None
-            except OSError:
-                return None
-            key.append(str(digest))
-        return tuple(key)
+        """The map's key in the process-wide map cache: the sha256 of every map file's bytes
+        (small files: hashing them costs a fraction of parsing them); None when one is missing.
+        Hashed here rather than taken from the manifest, so a file altered behind its manifest
+        is read as it is, as without the cache."""
+        try:
+            return tuple(file_sha256(self.folder / name) for name in MAP_FILES)
+        except OSError:
+            return None
 
     def _read_map(self) -> VectorMap:
         # column by column (the polylines as slices of one array per column, the other columns
@@ -930,8 +921,8 @@ class LogReader:
 
     def read_images(self, keys: Iterable[tuple[str, int]]) -> tuple[np.ndarray, np.ndarray]:
         """The encoded bytes of several images, (camera, t_ns) each, gathered into one buffer
-        with one open of ``images.bin`` and one read per image straight into the buffer (no
-        intermediate ``bytes``). Returns ``(data, bounds)``: uint8 ``data`` and int64 ``bounds``
+        with one open of ``images.bin`` and reads straight into the buffer (no intermediate
+        ``bytes``): one per run of images that follow each other in the file as in ``keys``. Returns ``(data, bounds)``: uint8 ``data`` and int64 ``bounds``
         of len(keys) + 1 byte offsets (image ``i`` is ``data[bounds[i]:bounds[i + 1]]``)."""
         pos = self.image_rows
         spans = []
@@ -953,19 +944,19 @@ class LogReader:
                 while got < n:  # a raw read may return fewer bytes than asked for
                     k = f.readinto(view[a + got : a + n])
                     if not k:
-                        raise StoreError(f"{path}: truncated (image at offset {off})")
+                        raise StoreError(f"{path}: truncated (no bytes at offset {off + got})")
                     got += k
         return data, bounds
 
 
 def _runs_of(spans: list[tuple[int, int]], starts: list[int]) -> Iterator[tuple[int, int, int]]:
     """The reads of :meth:`LogReader.read_images`: (file offset, buffer offset, bytes) of each
-    run of images that follow each other in the file as in the buffer, one read per run. The
-    store appends a log's images in time order, so the cameras of one time, asked for in that
-    order, are one read instead of one per camera."""
+    run of images that follow each other in the file as in the buffer (``starts``: the images'
+    consecutive buffer offsets), one read per run. The store appends a log's images in time
+    order, so the cameras of one time, asked for in that order, are one read, not one each."""
     run: list[int] | None = None
     for (off, n), a in zip(spans, starts):
-        if run is not None and off == run[0] + run[2] and a == run[1] + run[2]:
+        if run is not None and off == run[0] + run[2]:  # next in the file, as in the buffer
             run[2] += n
             continue
         if run is not None:

@@ -225,8 +225,9 @@ def project_points(poly: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.nd
     cum = np.concatenate([[0.0], np.cumsum(seg_len)])[:-1]
     ap = pts[:, None, :] - a[None, :, :]
     u = (ap * ab[None]).sum(-1) / seg_len[None] ** 2
-    # np.clip(u, 0, 1) as maximum then minimum with the bounds first: the same values (signed
-    # zeros and NaN included), without clip's Python-level dispatch
+    # np.clip(u, 0, 1) as maximum then minimum with the bounds first, without clip's Python-level
+    # dispatch: the same values (checked bit for bit, NaN and signed zeros included, with numpy 2
+    # on x86-64; another SIMD path could differ in a zero's sign)
     uc = np.minimum(1.0, np.maximum(0.0, u))
     # let the first/last segment extend so points before/after the path get s < 0 / s > L
     uc[:, 0] = np.minimum(u[:, 0], 1.0)

@@ -97,8 +97,8 @@ def lead_vehicle(
         return None
     s, lat = project_points(path_xy, np.stack([xo[near], yo[near]], -1))
     # the path's steps once (np.diff's subtraction), for its length and its cumulative length
-    d = path_xy[1:] - path_xy[:-1]
-    steps = np.hypot(d[:, 0], d[:, 1])
+    step_xy = path_xy[1:] - path_xy[:-1]
+    steps = np.hypot(step_xy[:, 0], step_xy[:, 1])
     path_len = float(steps.sum())
     inside = (s > 0) & (s <= path_len) & (np.abs(lat) <= max_lateral_m)
     if not inside.any():

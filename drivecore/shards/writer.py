@@ -507,8 +507,8 @@ class LogWriter:
         from the very bytes it wrote; the index is first checked against the log's manifest
         (:meth:`LogReader.check_image_index`: a cheap check, the bytes are not rehashed). A
         reader of the dataset still checks every image against its id
-        (:meth:`drivecore.shards.reader.ImageStore.bytes`). The bytes are gathered with one
-        read per image into one buffer and kept as views of it until the commit.
+        (:meth:`drivecore.shards.reader.ImageStore.bytes`). The bytes are gathered into one
+        buffer (:meth:`LogReader.read_images`) and kept as views of it until the commit.
         ``sizes``: (width, height) in pixels per camera; by default the index's, else the header's.
         """
         refs = [(str(c), int(t)) for c, t in refs]
@@ -1010,7 +1010,7 @@ class DatasetWriter:
         tmp = pending.get("images_tmp")
         table = pending.get("images_table")
         if tmp is not None and table is not None:
-            # a deferred image part (_commit_log): encoded here, then synced
+            # a deferred image part (_commit_log): encoded here, then synced as any part is
             marker["files"]["images"] = _write_image_part(Path(tmp), table)
         if tmp is not None:
             _fsync_path(tmp)
@@ -1020,8 +1020,9 @@ class DatasetWriter:
     @contextlib.contextmanager
     def deferred_commits(self) -> Iterator[None]:
         """Inside the block, a committed log is sealed (:meth:`seal_log`: the image part's and
-        the marker's fsync, which wait for the disk) on a background thread, in commit order,
-        while the caller goes on with the next log; :meth:`seal_later` queues seals handed over
+        the marker's fsync, which wait for the disk, and the image part's encoding, hash and
+        write, which release the GIL) on a background thread, in commit order, while the caller
+        goes on with the next log; :meth:`seal_later` queues seals handed over
         by other processes the same way. On exit every queued seal is done (also when the block
         raises) and the first seal error is raised. What ends up on disk, and in what order per
         log, is what a plain commit writes; a crash before a log's seal leaves it unwritten."""

@@ -168,37 +168,34 @@ def test_deferred_commits_encode_image_parts_on_the_seal_thread(
 def test_deferred_image_parts_wait_for_a_slow_disk(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, reference: dict[str, bytes]
 ) -> None:
-    """A queued image part holds its log's image bytes: when the seal thread is the slower side
-    a commit waits for the previous part, so at most one is held besides the caller's."""
+    """A queued image part holds its log's image bytes: while the seal thread is still on one
+    log's part, the next commit with a part waits for it (one held besides the caller's)."""
     import threading
-    import time
 
     real = wmod._write_image_part
-    real_later = wmod.DatasetWriter.seal_later
-    lock = threading.Lock()
-    held = {"now": 0, "max": 0}
+    disk = threading.Event()  # the first part's write blocks until set: a stalled disk
+    first = threading.Event()
 
-    def slow(tmp: Path, table: Any) -> Any:
-        time.sleep(0.03)  # a slow disk
-        out = real(tmp, table)
-        with lock:
-            held["now"] -= 1
-        return out
+    def stalled(tmp: Path, table: Any) -> Any:
+        if not first.is_set():
+            first.set()
+            assert disk.wait(10)
+        return real(tmp, table)
 
-    def later(self: Any, pending: Any) -> None:
-        real_later(self, pending)
-        if "images_table" in pending:
-            with lock:
-                held["now"] += 1
-                held["max"] = max(held["max"], held["now"])
-
-    monkeypatch.setattr(wmod, "_write_image_part", slow)
-    monkeypatch.setattr(wmod.DatasetWriter, "seal_later", later)
+    monkeypatch.setattr(wmod, "_write_image_part", stalled)
     w = make_writer(tmp_path / "ds")
     with w.deferred_commits():
-        for i in range(8):
+        _add(w, 0)
+        assert first.wait(10)  # the seal thread is on log 0's part
+        second = threading.Thread(target=_add, args=(w, 1))
+        second.start()
+        second.join(0.3)
+        assert second.is_alive()  # log 1's commit waits for log 0's part
+        disk.set()
+        second.join(10)
+        assert not second.is_alive()
+        for i in range(2, 8):
             _add(w, i)
-    assert held == {"now": 0, "max": 1}
     w.finalize()
     assert files_of(tmp_path / "ds") == reference
 

@@ -85,15 +85,26 @@ def test_map_files_not_as_listed_are_read(tmp_path: Path) -> None:
         _ = LogReader(b.folder).map
 
 
-def test_manifest_without_map_digests_reads_the_files(tmp_path: Path) -> None:
+def test_the_key_is_the_files_bytes_not_the_manifest(tmp_path: Path) -> None:
+    """A map file altered behind its manifest (even to the same size) is read as it is: the
+    cache key hashes the files, so the manifest's digests neither give a hit nor prevent one."""
+    from drivecore.hashing import file_sha256
+
     readers = _store(tmp_path)
-    b = readers["b"]
+    a, b = readers["a"], readers["b"]
     manifest = json.loads((b.folder / "manifest.json").read_text())
-    del manifest["files"]["lanes.parquet"]["sha256"]
+    for name in store_mod.MAP_FILES:
+        manifest["files"][name]["sha256"] = "0" * 64  # wrong: never consulted
     (b.folder / "manifest.json").write_text(json.dumps(manifest))
     r = LogReader(b.folder)
-    assert r._map_key() is None
-    assert _typed(r.map) == _typed(_map_plain(b.folder)) and not store_mod._MAPS
+    assert r._map_key() == tuple(file_sha256(b.folder / n) for n in store_mod.MAP_FILES) == a._map_key()
+    _ = a.map
+    assert _typed(r.map) == _typed(_map_plain(b.folder)) and len(store_mod._MAPS) == 1  # a hit
+    lanes = b.folder / "lanes.parquet"
+    data = bytearray(lanes.read_bytes())
+    data[-40] ^= 0xFF  # the same size, other bytes
+    lanes.write_bytes(bytes(data))
+    assert LogReader(b.folder)._map_key() != a._map_key()
 
 
 def test_the_cache_keeps_a_few_maps(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
