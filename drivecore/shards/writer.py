@@ -945,9 +945,10 @@ class DatasetWriter:
         files: dict[str, dict[str, Any]] = {"rows": {"bytes": rows_data.size}}
         images_tmp = None
         # the image part's encoding, hash and write are left to this process's seal thread
-        # (deferred_commits): all three release the GIL, so on one core they overlap the next
-        # log's Python work; a seal handed to another process gets the part written here
-        encode_later = bool(ims) and self._sealer is not None and self._seal_to == self.seal_later
+        # (inside deferred_commits, which alone sends seals to seal_later): all three release
+        # the GIL, so they run on another core beside the next log's Python work; a seal handed
+        # to another process gets the part written here
+        encode_later = bool(ims) and self._seal_to == self.seal_later
         if ims:
             # Written once, already in its final form: the merge links it into images/ (no copy).
             # Under a temp name until sealed (fsynced, renamed), which may happen later.
