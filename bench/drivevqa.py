@@ -28,6 +28,18 @@ through the same process-wide cache as the build's (:attr:`LogReader.map`: the l
 read its files once, the others get a copy), and every timed run, floor and builds alike,
 starts with that cache and the map indexes empty (:func:`cold_maps`), as a CLI build does.
 
+A third reference row, "shard write", is the build's write phase alone: the same rows and
+images, from the build's own describe and selection (done untimed), written by the same
+function (:func:`drivevqa.build.write_log_rows`) and merged, checked first to give the very
+shards of the build (same sha256). It is what the dataset contract of :mod:`drivecore.shards`
+adds to the floor, whatever the describe phase costs: Parquet encoding of rows and images, the
+sha256 of every file for the manifest, and the fsyncs of a crash-safe write. The last line
+of the report puts the two goals together: 1 worker within 2x the floor and 2 workers 1.8x
+faster than that need a build of at most 2 * 2 * floor / 1.8 CPU seconds on 2 busy cores (a
+2-worker build does at least the 1-worker build's work); it gives the shard write's and the
+build's CPU against that budget, and the most a second worker can gain given the cores the
+1-worker build already keeps busy (its encoding and hashing run on a second thread).
+
 The two narrower floors of earlier runs are kept beside it as reference rows, so old figures
 stay comparable: "reads only" opens the image index and reads the used images into memory
 (the floor of the runs before this one; 0.030 s for the realistic preset, where the build was
@@ -40,6 +52,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import os
 import shutil
 import statistics
@@ -56,9 +69,9 @@ import pyarrow.parquet as pq  # noqa: E402
 from bench._common import table, write_json  # noqa: E402
 from drivecore.mapquery import clear_map_indexes  # noqa: E402
 from drivecore.samples import SampleConfig, sample_times  # noqa: E402
-from drivecore.store import SceneStore, clear_map_cache  # noqa: E402
-from drivevqa.build import build  # noqa: E402
-from drivevqa.generate import DriveVQAConfig  # noqa: E402
+from drivecore.store import LogReader, SceneStore, clear_map_cache, open_logs  # noqa: E402
+from drivevqa.build import _phase1_here, _shared_images, _writer, build, write_log_rows  # noqa: E402
+from drivevqa.generate import DriveVQAConfig, select  # noqa: E402
 
 CAMS_8 = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0")
 PRESETS = {
@@ -152,6 +165,58 @@ def cold_maps() -> None:
     after the first, but not the worker, which made the 2-worker build look slower than it is."""
     clear_map_cache()
     clear_map_indexes()
+
+
+WritePlan = list[tuple[Path, list[dict[str, object]], list[str]]]
+
+
+def write_plan(store: Path, dataset: Path, cfg: DriveVQAConfig) -> tuple[WritePlan, dict[str, object]]:
+    """What the build's write phase gets, per log in log-id order (untimed, for
+    :func:`write_floor`): (log folder, its selected rows in the build's order, the image ids an
+    earlier log's part stores), from the build's own describe and selection; and the rows'
+    provenance (as in the built ``dataset``, less the per-log fingerprint)."""
+    readers = sorted(open_logs(store), key=lambda r: r.log_id)
+    cands = [_phase1_here(r, cfg) for r in readers]
+    selected, _ = select(cands, cfg)
+    by_log: dict[str, list[dict[str, object]]] = {}
+    for r in selected:
+        by_log.setdefault(str(r["log_id"]), []).append(r)
+    shared = _shared_images(readers, by_log, {c.log_id: c.image_ids for c in cands})
+    first = sorted(dataset.glob("*.parquet"))[0]
+    prov = json.loads(pq.read_table(first, columns=["provenance"]).column(0)[0].as_py())
+    prov.pop("log_fingerprint")
+    plan = [(r.folder, by_log.get(r.log_id, []), shared.get(r.log_id, [])) for r in readers]
+    return plan, prov
+
+
+def write_floor(
+    plan: WritePlan, prov: dict[str, object], out: Path, cfg: DriveVQAConfig, cameras: list[str], source: Path
+) -> None:
+    """The build's write phase alone: the same rows and images written by the same function
+    (:func:`drivevqa.build.write_log_rows`, one worker, seals deferred as in the build), then
+    merged into shards and a manifest; no describe, no selection. What any generator of this
+    dataset has to do once it knows its rows: Arrow and Parquet encoding of rows and images, the
+    sha256 of every file for the manifest, and the fsyncs that make the dataset durable. Each
+    log is opened afresh, so its image index is read here (the build reads it while describing)."""
+    writer = _writer(out, cfg, [str(source)], cameras)
+    with writer.deferred_commits():
+        for folder, rows, shared in plan:
+            if rows:
+                write_log_rows(writer, LogReader(folder), rows, cfg, prov, shared)  # type: ignore[arg-type]
+    writer.finalize()
+
+
+def same_shards(a: dict[str, object], b: dict[str, object]) -> bool:
+    """Whether two manifests list the same row and image shards (paths, rows, sha256)."""
+
+    def key(m: dict[str, object]) -> list[tuple[object, ...]]:
+        return [
+            (s["path"], s["rows"], s["sha256"])
+            for k in ("shards", "image_shards")
+            for s in m[k]  # type: ignore[attr-defined]
+        ]
+
+    return key(a) == key(b)
 
 
 def cpu_seconds() -> float:
@@ -253,6 +318,34 @@ def main() -> None:
                     "cpu_ratio": c_floor / c,
                 }
             )
+        # the shard write alone, checked to write the very shards of the build first
+        cold_maps()
+        plan, prov = write_plan(store, tmp / "warm", cfg)
+        cams = list(manifest["cameras"])
+        wf_out = tmp / "write-floor"
+        write_floor(plan, prov, wf_out, cfg, cams, store)
+        if not same_shards(json.loads((wf_out / "manifest.json").read_text()), manifest):
+            raise SystemExit(
+                "the shard-write floor did not write the build's shards: its figure would mislead"
+            )
+
+        def write_setup() -> None:
+            shutil.rmtree(wf_out, ignore_errors=True)
+            cold_maps()
+
+        t_write, c_write, _ = timed(
+            lambda: write_floor(plan, prov, wf_out, cfg, cams, store), a.repeats, setup=write_setup
+        )
+        rows.append(
+            {
+                "run": "reference: shard write of the built rows + images (no describe)",
+                "seconds": t_write,
+                "cpu_s": c_write,
+                "samples_per_s": n_samples / t_write,
+                "ratio": t_floor / t_write,
+                "cpu_ratio": c_floor / c_write,
+            }
+        )
         # 1 and 2 workers alternate, so both see the same (shared-machine) load over the run
         walls: dict[int, list[float]] = {1: [], 2: []}
         cpus: dict[int, list[float]] = {1: [], 2: []}
@@ -296,6 +389,17 @@ def main() -> None:
             f"of the floor (goal >= 50%; CPU: {c_floor / cpu[1]:.0%}); "
             f"{t_reads / res[1]:.0%} of the old reads-only floor"
         )
+        # Both goals at once: 1 worker within 2x the floor's wall time, and 2 workers 1.8x faster
+        # than that on these CPUs, need a 2-worker build of at most 2 * (2 * floor) / 1.8 CPU
+        # seconds (two busy cores); a 2-worker build does at least the 1-worker build's work.
+        cpu_budget = 2 * 2 * t_floor / 1.8
+        cores_1w = cpu[1] / res[1]
+        print(
+            f"both goals need a build of <= {cpu_budget:.3f} CPU s (2 x 2 x floor / 1.8); the shard write "
+            f"alone uses {c_write:.3f} CPU s ({c_write / cpu_budget:.0%} of it), the 1-worker build "
+            f"{cpu[1]:.3f} ({cpu[1] / cpu_budget:.0%}); the 1-worker build keeps {cores_1w:.2f} cores busy, "
+            f"so 2 workers on {os.cpu_count()} CPUs can be at most {os.cpu_count() / cores_1w:.2f}x faster"
+        )
         write_json(
             "drivevqa" if a.preset == "realistic" else f"drivevqa-{a.preset}",
             {
@@ -314,6 +418,11 @@ def main() -> None:
                 "floor_cpu_fraction_1w": c_floor / cpu[1],
                 "floor_definition": "store tables + image index read, used images read and written to one file",
                 "reads_only_floor_fraction_1w": t_reads / res[1],
+                "write_floor_fraction_1w": t_write / res[1],
+                "write_floor_cpu_s": c_write,
+                "cpu_budget_both_goals_s": cpu_budget,
+                "cores_busy_1w": cores_1w,
+                "max_speedup_2w_from_cores": (os.cpu_count() or 1) / cores_1w,
                 "reads_only_floor_cpu_fraction_1w": c_reads / cpu[1],
                 "ms_per_sample_reads_only_floor": 1000 * t_reads / n_samples,
                 "logs": n_logs,
