@@ -35,8 +35,9 @@ shards of the build (same sha256). It is what the dataset contract of :mod:`driv
 adds to the floor, whatever the describe phase costs: Parquet encoding of rows and images, the
 sha256 of every file for the manifest, and the fsyncs of a crash-safe write. The last line
 of the report puts the two goals together: 1 worker within 2x the floor and 2 workers 1.8x
-faster than that need a build of at most 2 * 2 * floor / 1.8 CPU seconds on 2 busy cores (a
-2-worker build does at least the 1-worker build's work); it gives the shard write's and the
+faster than that need a build of at most busy * 2 * floor / 1.8 CPU seconds, busy being the
+cores a 2-worker build can keep busy (2 here; a 2-worker build does at least the 1-worker
+build's work); it gives the shard write's and the
 build's CPU against that budget, and the most a second worker can gain given the cores the
 1-worker build already keeps busy (its encoding and hashing run on a second thread).
 
@@ -390,15 +391,21 @@ def main() -> None:
             f"{t_reads / res[1]:.0%} of the old reads-only floor"
         )
         # Both goals at once: 1 worker within 2x the floor's wall time, and 2 workers 1.8x faster
-        # than that on these CPUs, need a 2-worker build of at most 2 * (2 * floor) / 1.8 CPU
-        # seconds (two busy cores); a 2-worker build does at least the 1-worker build's work.
-        cpu_budget = 2 * 2 * t_floor / 1.8
+        # than that, need a 2-worker build of at most busy * (2 * floor) / 1.8 CPU seconds, where
+        # busy is the most cores it can keep busy (the CPUs, or two copies of the 1-worker
+        # build's threads); a 2-worker build does at least the 1-worker build's work.
         cores_1w = cpu[1] / res[1]
+        n_cpus = os.cpu_count() or 1
+        busy = min(n_cpus, 2 * cores_1w)
+        cpu_budget = busy * 2 * t_floor / 1.8
+        # two workers split the work in two, and on n CPUs run at most n / cores_1w copies of a
+        # 1-worker build's load at once
+        max_speedup = min(2.0, n_cpus / cores_1w)
         print(
-            f"both goals need a build of <= {cpu_budget:.3f} CPU s (2 x 2 x floor / 1.8); the shard write "
+            f"both goals need a build of <= {cpu_budget:.3f} CPU s ({busy:.2f} cores x 2 x floor / 1.8); the shard write "
             f"alone uses {c_write:.3f} CPU s ({c_write / cpu_budget:.0%} of it), the 1-worker build "
             f"{cpu[1]:.3f} ({cpu[1] / cpu_budget:.0%}); the 1-worker build keeps {cores_1w:.2f} cores busy, "
-            f"so 2 workers on {os.cpu_count()} CPUs can be at most {os.cpu_count() / cores_1w:.2f}x faster"
+            f"so 2 workers on {n_cpus} CPUs can be at most {max_speedup:.2f}x faster"
         )
         write_json(
             "drivevqa" if a.preset == "realistic" else f"drivevqa-{a.preset}",
@@ -422,7 +429,7 @@ def main() -> None:
                 "write_floor_cpu_s": c_write,
                 "cpu_budget_both_goals_s": cpu_budget,
                 "cores_busy_1w": cores_1w,
-                "max_speedup_2w_from_cores": (os.cpu_count() or 1) / cores_1w,
+                "max_speedup_2w_from_cores": max_speedup,
                 "reads_only_floor_cpu_fraction_1w": c_reads / cpu[1],
                 "ms_per_sample_reads_only_floor": 1000 * t_reads / n_samples,
                 "logs": n_logs,
