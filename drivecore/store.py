@@ -922,8 +922,9 @@ class LogReader:
     def read_images(self, keys: Iterable[tuple[str, int]]) -> tuple[np.ndarray, np.ndarray]:
         """The encoded bytes of several images, (camera, t_ns) each, gathered into one buffer
         with one open of ``images.bin`` and reads straight into the buffer (no intermediate
-        ``bytes``): one per run of images that follow each other in the file as in ``keys``. Returns ``(data, bounds)``: uint8 ``data`` and int64 ``bounds``
-        of len(keys) + 1 byte offsets (image ``i`` is ``data[bounds[i]:bounds[i + 1]]``)."""
+        ``bytes``): one per run of images that follow each other in the file as in ``keys``.
+        Returns ``(data, bounds)``: uint8 ``data`` and int64 ``bounds`` of len(keys) + 1 byte
+        offsets (image ``i`` is ``data[bounds[i]:bounds[i + 1]]``)."""
         pos = self.image_rows
         spans = []
         for cam, t in keys:

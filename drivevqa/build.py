@@ -291,7 +291,8 @@ def _released(pool: cf.ProcessPoolExecutor) -> Iterator[cf.ProcessPoolExecutor]:
 
 
 _HAND_OVERS_LOCK = threading.Lock()
-_HAND_OVERS: list[float] = []  # the interval to restore, while builds with a pool run
+# while builds with a pool run in this process: how many, and the interval the first one found
+_HAND_OVERS = {"builds": 0, "saved_s": 0.0}
 
 
 @contextlib.contextmanager
@@ -305,18 +306,17 @@ def _prompt_hand_overs(interval_s: float = 0.0005) -> Iterator[None]:
     once (threads of one process) share one setting, and the last one to finish restores the
     interval the first one found."""
     with _HAND_OVERS_LOCK:
-        if not _HAND_OVERS:
-            _HAND_OVERS.append(sys.getswitchinterval())
-            sys.setswitchinterval(min(_HAND_OVERS[0], interval_s))
-        else:
-            _HAND_OVERS.append(_HAND_OVERS[0])
+        if not _HAND_OVERS["builds"]:
+            _HAND_OVERS["saved_s"] = sys.getswitchinterval()
+            sys.setswitchinterval(min(_HAND_OVERS["saved_s"], interval_s))
+        _HAND_OVERS["builds"] += 1
     try:
         yield
     finally:
         with _HAND_OVERS_LOCK:
-            old = _HAND_OVERS.pop()
-            if not _HAND_OVERS:
-                sys.setswitchinterval(old)
+            _HAND_OVERS["builds"] -= 1
+            if not _HAND_OVERS["builds"]:
+                sys.setswitchinterval(_HAND_OVERS["saved_s"])
 
 
 def _map_shared(

@@ -373,9 +373,9 @@ def read_mcap(
 
 
 def _undecodable(asm: LogAssembler, topic: str, log_time: int, e: Exception) -> None:
-    asm.count(f"undecodable:{topic}")
-    if asm.dropped[f"undecodable:{topic}"] == 1:
-        asm.warn(f"{topic}: message at t_ns={log_time} failed to decode ({e}); skipped")
+    asm.count_and_warn_first(
+        f"undecodable:{topic}", f"{topic}: message at t_ns={log_time} failed to decode ({e}); skipped"
+    )
 
 
 def _summary_channels(f: Any) -> list[tuple[str, str]]:

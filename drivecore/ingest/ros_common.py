@@ -418,6 +418,13 @@ class LogAssembler:
             self.warnings.append(msg)
         log.warning("%s: %s", self.path, msg)
 
+    def count_and_warn_first(self, key: str, msg: str) -> None:
+        """Count one skipped message under ``key``; warn with ``msg`` on the first only (a bad
+        topic is one warning, not one per message)."""
+        self.dropped[key] += 1
+        if self.dropped[key] == 1:
+            self.warn(msg)
+
     def abort(self) -> None:
         if self._writer is not None:
             self._writer.abort()
@@ -529,6 +536,7 @@ class LogAssembler:
             size = image_size(data, fmt)
             self.cam_size[camera] = size
         try:
+            # the writer attribute once it exists (the property's call saved on every image)
             (self._writer or self.writer).append_image(camera, t_ns, data, fmt, size[0], size[1])
         except StoreError:  # the store refuses a second image of one camera at one time
             self.count("image_duplicate")
@@ -1508,9 +1516,10 @@ def dispatch(
 
 def malformed(asm: LogAssembler, topic: str, log_t: int, e: Exception) -> None:
     """Count a message whose handler failed (as :func:`dispatch` does); warn on the first."""
-    asm.count(f"malformed:{topic}")
-    if asm.dropped[f"malformed:{topic}"] == 1:
-        asm.warn(f"{topic}: message at t_ns={log_t} could not be read ({type(e).__name__}: {e}); skipped")
+    asm.count_and_warn_first(
+        f"malformed:{topic}",
+        f"{topic}: message at t_ns={log_t} could not be read ({type(e).__name__}: {e}); skipped",
+    )
 
 
 __all__ = [

@@ -155,10 +155,10 @@ def _ingest_open(
                 try:
                     msg = reader.deserialize(raw, conn.msgtype)
                 except Exception as e:  # noqa: BLE001 - one undecodable message / topic
-                    key = f"undecodable:{conn.topic}"
-                    asm.count(key)
-                    if asm.dropped[key] == 1:
-                        asm.warn(f"{conn.topic}: message does not deserialize ({e}); skipped")
+                    asm.count_and_warn_first(
+                        f"undecodable:{conn.topic}",
+                        f"{conn.topic}: message does not deserialize ({e}); skipped",
+                    )
                     continue
                 dispatch(asm, handler, role, cam, msg, t_ns, conn.topic)
     except SourceError:

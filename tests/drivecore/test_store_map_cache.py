@@ -53,7 +53,7 @@ def test_logs_of_one_map_get_copies_equal_to_the_read(tmp_path: Path) -> None:
     ma, mb = maps["a"], maps["b"]
     assert ma is not mb and not ma.is_empty
     # nothing mutable shared: not with each other, not with the kept map
-    kept = store_mod._MAPS[tuple(str(d) for d in a.map_file_digests())]
+    kept = store_mod._MAPS[a._map_key()]
     for other in (mb, kept):
         assert not any(np.shares_memory(x, y) for x in _arrays(ma) for y in _arrays(other))
         for la, lo in zip(ma.lanes, other.lanes):
@@ -113,7 +113,7 @@ def test_the_cache_keeps_a_few_maps(tmp_path: Path, monkeypatch: pytest.MonkeyPa
     for r in readers.values():
         _ = r.map
         assert len(store_mod._MAPS) == 1
-    assert next(iter(store_mod._MAPS)) == tuple(str(d) for d in r.map_file_digests())
+    assert next(iter(store_mod._MAPS)) == r._map_key()
 
 
 def test_route_resampling_from_the_path_arc_length_equals_resample_polyline() -> None:
