@@ -11,7 +11,6 @@ All coordinates are world-frame metres; headings are radians CCW from +x. Left i
 
 from __future__ import annotations
 
-import hashlib
 import weakref
 from dataclasses import dataclass
 from itertools import accumulate
@@ -653,7 +652,8 @@ def map_index(vmap: VectorMap, content_key: str | None = None) -> MapIndex:
     """The :class:`MapIndex` of a map, built on first use and cached for the map's lifetime.
 
     ``content_key`` names the map's content when the caller knows it (e.g. the digests of the
-    store files the map was read from, :func:`map_content_key`): a map with the key of one
+    store files the map was read from, :meth:`drivecore.store.LogReader.map_content_key`): a
+    map with the key of one
     indexed before shares that index's geometry (trees, polygons, resampled lanes, widths and
     successor choices, all functions of the content) and gets memos of its own (current lanes,
     lane positions, route lanes), so the logs of one town build its index once per process.
@@ -675,24 +675,6 @@ def clear_map_indexes() -> None:
     of each content builds its index again (a benchmark's cold start; answers never change)."""
     _CACHE.clear()
     _BY_CONTENT.clear()
-
-
-def map_content_key(file_digests: list[str | None], vmap: VectorMap) -> str | None:
-    """A content key for :func:`map_index`: the sha256 digests of the files ``vmap`` was read
-    from (None when one is unknown: no key), together with the lane ids and centrelines read
-    from them (so a file altered behind its manifest does not pass for the original)."""
-    if not file_digests or any(d is None for d in file_digests):
-        return None
-    h = hashlib.sha256("|".join(str(d) for d in file_digests).encode())
-    h.update("|".join(ln.id for ln in vmap.lanes).encode())
-    if vmap.lanes:
-        h.update(
-            np.concatenate([np.asarray(ln.centerline, np.float64).reshape(-1) for ln in vmap.lanes]).tobytes()
-        )
-    h.update(
-        f"{len(vmap.crosswalks)}|{len(vmap.stop_lines)}|{len(vmap.areas)}|{len(vmap.drivable_area)}".encode()
-    )
-    return h.hexdigest()
 
 
 # lane-change side codes, shared with the auxiliary label (0 none, 1 left, 2 right)

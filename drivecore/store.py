@@ -697,11 +697,13 @@ class LogReader:
             valid=dense("valid", np.bool_),
         )
 
-    def map_file_digests(self) -> list[str | None]:
-        """The manifest's sha256 of each file :attr:`map` is read from (:data:`MAP_FILES`, None
-        where it lists none): what the map's content depends on, known without reading it."""
-        files = self.manifest.get("files", {})
-        return [files.get(n, {}).get("sha256") for n in MAP_FILES]
+    def map_content_key(self) -> str | None:
+        """What :attr:`map` was read from, as a key of its content: the sha256 of each of its
+        files' bytes (:data:`MAP_FILES`), as :attr:`map` hashed them for the process's map
+        cache. Logs with the same key have the same map (e.g. to share one
+        :func:`drivecore.mapquery.map_index`). None where the map was not read from files."""
+        _ = self.map
+        return self.__dict__.get("_map_content_key")
 
     @functools.cached_property
     def map(self) -> VectorMap:
@@ -713,6 +715,7 @@ class LogReader:
         key = self._map_key()
         if key is None:
             return self._read_map()
+        self.__dict__["_map_content_key"] = "|".join(key)
         with _MAP_LOCK:
             pristine = _MAPS.get(key)
         if pristine is None:

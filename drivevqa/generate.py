@@ -24,7 +24,7 @@ from drivecore.behavior.batch import SampleBatch
 from drivecore.behavior.meta_actions import prefetch_lanes
 from drivecore.errors import DriveCoreError
 from drivecore.hashing import rng_for, sha256_hex, stable_id
-from drivecore.mapquery import map_content_key, map_index
+from drivecore.mapquery import map_index
 from drivecore.samples import SampleConfig, sample_times
 from drivecore.schema import rig_order
 from drivevqa.describe import Description, describe
@@ -181,8 +181,8 @@ def log_candidates(reader: Any, cfg: DriveVQAConfig, templates: TemplateSet | No
     # the log's map index: shared with the logs of the same map this process described before
     # (the same content: the same answers), so a town's index is built once
     if not reader.map.is_empty:
-        digests = getattr(reader, "map_file_digests", list)()  # a store reader's; else no key
-        map_index(reader.map, map_content_key(digests, reader.map))
+        key = getattr(reader, "map_content_key", lambda: None)()  # a store reader's; else no key
+        map_index(reader.map, key)
     # the current lanes the descriptions will ask for, in one batch (no result changes)
     prefetch_lanes(reader, times)
     # the behaviour facts of every sample time (waypoints, meta-actions, controls, the logged

@@ -334,14 +334,17 @@ def test_store_of_sha256_image_ids_still_reads_and_verifies(tmp_path: Path) -> N
         SceneStore(tmp_path).open(log.log_id).verify()
 
 
-def test_map_file_digests_are_the_manifest_entries_of_the_map_files(tmp_path: Path) -> None:
+def test_map_content_key_is_the_sha256_of_the_map_files(tmp_path: Path) -> None:
+    from drivecore.hashing import file_sha256
     from drivecore.store import MAP_FILES
 
     log = straight_road_log(n_steps=10)
     SceneStore(tmp_path).write(log)
     r = SceneStore(tmp_path).open(log.log_id)
-    files = r.manifest["files"]
-    assert r.map_file_digests() == [files[n]["sha256"] for n in MAP_FILES]
-    assert all(len(d) == 64 for d in r.map_file_digests())  # every map file listed
-    del r.manifest["files"]["lanes.parquet"]
-    assert r.map_file_digests()[0] is None
+    key = r.map_content_key()
+    assert key == "|".join(file_sha256(r.folder / n) for n in MAP_FILES)
+    # as the store wrote them: the manifest's digests of the same files
+    assert key == "|".join(r.manifest["files"][n]["sha256"] for n in MAP_FILES)
+    injected = SceneStore(tmp_path).open(log.log_id)
+    injected.__dict__["map"] = log.map  # a map not read from files: no key
+    assert injected.map_content_key() is None

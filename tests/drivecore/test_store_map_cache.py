@@ -44,7 +44,7 @@ def _arrays(vmap: VectorMap) -> list[np.ndarray]:
 def test_logs_of_one_map_get_copies_equal_to_the_read(tmp_path: Path) -> None:
     readers = _store(tmp_path)
     a, b, c = readers["a"], readers["b"], next(r for k, r in readers.items() if k not in "ab")
-    assert a.map_file_digests() == b.map_file_digests() != c.map_file_digests()
+    assert a._map_key() == b._map_key() != c._map_key()
     maps = {k: r.map for k, r in readers.items()}
     assert len(store_mod._MAPS) == 2  # one per map content
     for k, r in readers.items():
@@ -132,11 +132,11 @@ def test_route_resampling_from_the_path_arc_length_equals_resample_polyline() ->
 
 def test_clearing_the_caches_reads_and_indexes_the_map_again(tmp_path: Path) -> None:
     from drivecore import mapquery
-    from drivecore.mapquery import clear_map_indexes, map_content_key
+    from drivecore.mapquery import clear_map_indexes
     from drivecore.store import clear_map_cache
 
     a = _store(tmp_path)["a"]
-    key = map_content_key(a.map_file_digests(), a.map)
+    key = a.map_content_key()
     first = map_index(a.map, key)
     assert store_mod._MAPS and mapquery._BY_CONTENT[str(key)] is first
     clear_map_cache()

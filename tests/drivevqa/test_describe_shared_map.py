@@ -8,14 +8,15 @@ import copy
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 
 import drivecore.mapquery as mapquery
-import drivevqa.generate as generate_mod
 from drivecore.behavior import control_signals, ego_state_now, meta_actions, route_instructions
 from drivecore.geometry import project_to_polyline
-from drivecore.mapquery import MapIndex, map_content_key, map_index
-from drivecore.store import SceneStore
+from drivecore.mapquery import MapIndex, map_index
+from drivecore.store import LogReader, SceneStore
 from drivevqa.generate import DriveVQAConfig, log_candidates
 from tests.drivecore.test_behavior_shared import _bits
 from tests.drivecore.test_features_logs import lane_change_log, straight_log
@@ -34,8 +35,7 @@ def _answers(index: MapIndex, poses: list[tuple[float, float, float]]) -> list[o
 def test_a_shared_index_answers_as_a_fresh_one() -> None:
     log = lane_change_log("left", n_steps=140)
     twin = copy.deepcopy(log.map)
-    key = map_content_key(["a", "b"], log.map)
-    assert key is not None and key == map_content_key(["a", "b"], twin)
+    key = "one map's content"
     first = map_index(log.map, key)
     shared = map_index(twin, key)
     assert shared is not first and shared.map is twin
@@ -52,14 +52,29 @@ def test_a_shared_index_answers_as_a_fresh_one() -> None:
     assert any(a is not None for a in ref[::4])
 
 
-def test_content_keys() -> None:
-    log = straight_log(n_steps=30)
-    key = map_content_key(["a", "b"], log.map)
-    assert map_content_key(["a", None], log.map) is None and map_content_key([], log.map) is None
-    assert map_content_key(["a", "c"], log.map) != key
-    moved = copy.deepcopy(log.map)
-    moved.lanes[0].centerline[0, 1] += 0.01  # a file altered behind its manifest
-    assert map_content_key(["a", "b"], moved) != key
+def test_content_keys_are_the_map_files_bytes(tmp_path: Path) -> None:
+    """Logs share a map index only when their map files have the same bytes: a lane boundary
+    changed behind the manifest (the centrelines and every count as before) is another key,
+    and its log gets an index of its own."""
+    store = store_of(tmp_path, [straight_log(n_steps=60, log_id="a"), straight_log(n_steps=60, log_id="b")])
+    a, b = (SceneStore(store).open(k) for k in ("a", "b"))
+    key = a.map_content_key()
+    assert key is not None and key == b.map_content_key()
+    lanes = pq.read_table(b.folder / "lanes.parquet")
+    left = lanes.column("left_boundary").to_pylist()
+    left[0] = [v + 2.0 if k % 2 else v for k, v in enumerate(left[0])]  # a wider first lane (x, y, ...)
+    i = lanes.schema.get_field_index("left_boundary")
+    pq.write_table(
+        lanes.set_column(i, lanes.schema.field(i), pa.array(left, lanes.schema.field(i).type)),
+        b.folder / "lanes.parquet",
+    )
+    altered = LogReader(b.folder)
+    assert altered.map_content_key() not in (None, key)
+    mapquery._BY_CONTENT.clear()
+    ia = map_index(a.map, a.map_content_key())
+    ib = map_index(altered.map, altered.map_content_key())
+    assert ib._poly_tree is not ia._poly_tree
+    assert _bits(ib.width(0)) == _bits(MapIndex(altered.map).width(0)) != _bits(ia.width(0))
 
 
 def test_candidates_of_logs_sharing_a_map_are_unchanged(
@@ -87,7 +102,7 @@ def test_candidates_of_logs_sharing_a_map_are_unchanged(
         for t in r.ego.t_ns[25:-85:7].tolist()
     ]
     # without the sharing: every log its own index
-    monkeypatch.setattr(generate_mod, "map_content_key", lambda *a, **k: None)
+    monkeypatch.setattr(LogReader, "map_content_key", lambda self: None)
     mapquery._BY_CONTENT.clear()
     fresh = sorted(SceneStore(store), key=lambda r: r.log_id)
     ref = [log_candidates(r, c) for c in cfgs for r in fresh]
