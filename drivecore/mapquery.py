@@ -241,15 +241,8 @@ class MapIndex:
         computes each time, so the same number)."""
         got = self._segs.get(i)
         if got is None:
-            c = self.dense(i).center
-            a, ab = c[:-1], c[1:] - c[:-1]
-            l2 = np.maximum((ab**2).sum(-1), 1e-12)
-            # the coordinates as contiguous columns: the point's arithmetic below is then on
-            # 1-D arrays. Its two-term sum may differ from the (N, 2) form's row sum in the sign
-            # of a zero only, which no result depends on (a distance through hypot; s + u * len
-            # with s >= 0)
-            cols = tuple(np.ascontiguousarray(v) for v in (a[:, 0], a[:, 1], ab[:, 0], ab[:, 1]))
-            got = self._segs[i] = (*cols, l2, np.sqrt(l2))
+            cols = _segment_columns(self.dense(i).center)
+            got = self._segs[i] = (*cols, np.sqrt(cols[-1]))
         ax, ay, bx, by, l2, seg_len = got
         # np.clip(v, 0, 1) as maximum then minimum with the bounds first, without clip's
         # Python-level dispatch: the same values (checked bit for bit, NaN and signed zeros
@@ -386,11 +379,7 @@ class MapIndex:
         and the distance (m) of (x, y) to that segment."""
         got = self._centre_segs.get(i)
         if got is None:
-            c = self.lanes[i].centerline
-            a, ab = c[:-1], c[1:] - c[:-1]
-            l2 = np.maximum((ab**2).sum(-1), 1e-12)
-            cols = tuple(np.ascontiguousarray(v) for v in (a[:, 0], a[:, 1], ab[:, 0], ab[:, 1]))
-            got = self._centre_segs[i] = (*cols, l2)
+            got = self._centre_segs[i] = _segment_columns(self.lanes[i].centerline)
         ax, ay, bx, by, l2 = got
         # np.clip(v, 0, 1) as in _dense_s_of: the same values
         u = np.minimum(1.0, np.maximum(0.0, ((x - ax) * bx + (y - ay) * by) / l2))
@@ -640,6 +629,17 @@ class MapIndex:
         if crosswalk:
             out["crosswalk"] = first_inside(self._cw_arr[self._cw_tree.query(line, predicate="intersects")])
         return out
+
+
+def _segment_columns(c: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The segments of polyline ``c`` (N, 2) as contiguous columns: start x, start y, vector x,
+    vector y, and the squared length (at least 1e-12), as ``project_to_polyline`` computes them.
+    A point's projection on them is arithmetic on 1-D arrays; its two-term sum may differ from
+    the (N, 2) form's row sum in the sign of a zero only, which no result depends on (a distance
+    through hypot; s + u * len with s >= 0)."""
+    a, ab = c[:-1], c[1:] - c[:-1]
+    l2 = np.maximum((ab**2).sum(-1), 1e-12)
+    return (*(np.ascontiguousarray(v) for v in (a[:, 0], a[:, 1], ab[:, 0], ab[:, 1])), l2)
 
 
 _CACHE: weakref.WeakKeyDictionary[VectorMap, MapIndex] = weakref.WeakKeyDictionary()
