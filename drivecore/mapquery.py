@@ -19,7 +19,7 @@ import numpy as np
 import shapely
 from shapely import STRtree
 
-from drivecore.geometry import arc_length, project_to_polyline, resample_polyline, wrap_angle
+from drivecore.geometry import arc_length, clip01, project_to_polyline, resample_polyline, wrap_angle
 from drivecore.schema import (
     AreaKind,
     Lane,
@@ -244,10 +244,7 @@ class MapIndex:
             cols = _segment_columns(self.dense(i).center)
             got = self._segs[i] = (*cols, np.sqrt(cols[-1]))
         ax, ay, bx, by, l2, seg_len = got
-        # np.clip(v, 0, 1) as maximum then minimum with the bounds first, without clip's
-        # Python-level dispatch: the same values (checked bit for bit, NaN and signed zeros
-        # included, with numpy 2 on x86-64; another SIMD path could differ in a zero's sign)
-        u = np.minimum(1.0, np.maximum(0.0, ((x - ax) * bx + (y - ay) * by) / l2))
+        u = clip01(((x - ax) * bx + (y - ay) * by) / l2)
         k = int(np.argmin(np.hypot(x - (ax + u * bx), y - (ay + u * by))))
         return float(self.dense(i).s[k] + u[k] * seg_len[k])
 
@@ -381,8 +378,7 @@ class MapIndex:
         if got is None:
             got = self._centre_segs[i] = _segment_columns(self.lanes[i].centerline)
         ax, ay, bx, by, l2 = got
-        # np.clip(v, 0, 1) as in _dense_s_of: the same values
-        u = np.minimum(1.0, np.maximum(0.0, ((x - ax) * bx + (y - ay) * by) / l2))
+        u = clip01(((x - ax) * bx + (y - ay) * by) / l2)
         d = np.hypot(ax + u * bx - x, ay + u * by - y)
         seg = int(np.argmin(d))
         h = np.arctan2(by[seg], bx[seg])
@@ -550,8 +546,7 @@ class MapIndex:
             ids.append(self.ids[i])
             total += float(d.s[-1])
         xy = np.concatenate(chunks)
-        step = xy[1:] - xy[:-1]  # arc_length(xy), its np.diff inline
-        s = np.concatenate([[0.0], np.cumsum(np.hypot(step[:, 0], step[:, 1]))])
+        s = arc_length(xy)
         bounds = list(accumulate(len(c) for c in chunks))  # the chunks' ends (as a cumsum)
         spans: list[tuple[float, float]] = []
         for k in range(len(chunks)):

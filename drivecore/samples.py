@@ -308,6 +308,24 @@ def nearest_native_index(times: np.ndarray, t_ns: int) -> int:
     return i if abs(int(times[i]) - t_ns) < abs(int(times[i - 1]) - t_ns) else i - 1
 
 
+def nearest_native_indices(times: np.ndarray, query: np.ndarray) -> np.ndarray:
+    """For each of ``query`` (int64 ns), the index of the time of ``times`` (strictly increasing
+    int64 ns, as the schema holds a track's times) nearest to it; the earlier of two at the same
+    distance, as ``np.abs(times - q).argmin()`` gives and as :func:`nearest_native_index` does.
+    Queries before the first / after the last time get 0 / ``len(times) - 1``. Raises
+    ``ValueError`` for empty ``times`` (no time is nearest)."""
+    t = np.asarray(times, np.int64)
+    q = np.asarray(query, np.int64)
+    if not len(t):
+        raise ValueError("nearest_native_indices: no times to choose from")
+    # the neighbours t[i - 1] < q <= t[i] (one of them where q is outside the range): the right
+    # one only when strictly nearer, so a tie goes to the earlier
+    i = np.searchsorted(t, q)
+    left = np.maximum(i - 1, 0)
+    right = np.minimum(i, len(t) - 1)
+    return np.where(np.abs(t[right] - q) < np.abs(t[left] - q), right, left)
+
+
 def ego_center_xy(meta: LogMeta, x: float, y: float, yaw: float) -> tuple[float, float]:
     """The ego box centre (world m) from the logged reference point (rear axle or centre)."""
     if meta.ego_reference == EgoReference.CENTER:

@@ -25,7 +25,7 @@ from drivecore.behavior.meta_actions import prefetch_lanes
 from drivecore.errors import DriveCoreError
 from drivecore.hashing import rng_for, sha256_hex, stable_id
 from drivecore.mapquery import map_index
-from drivecore.samples import SampleConfig, sample_times
+from drivecore.samples import SampleConfig, nearest_native_indices, sample_times
 from drivecore.schema import rig_order
 from drivevqa.describe import Description, describe
 from drivevqa.templates import PAIR_TYPES, TASKS, Template, TemplateSet, load_templates, render
@@ -118,12 +118,6 @@ class _Fields(dict):  # type: ignore[type-arg]
         return self[key] if key in self else default
 
 
-def _supported(t: Template, d: Description) -> bool:
-    if t.map_required and not d.has_map:
-        return False
-    return all(d.available(n) for n in t.needs)
-
-
 def sample_times_for(reader: Any, cfg: DriveVQAConfig) -> list[int]:
     """The log's sample times: the ``stride_s`` grid, plus the keyframes a log with attached
     keyframe images lists (:mod:`drivevqa.keyframes`) that have a valid window."""
@@ -207,13 +201,14 @@ def log_candidates(reader: Any, cfg: DriveVQAConfig, templates: TemplateSet | No
         if not have:
             counts["samples_text_only"] += 1
         d = describe(reader, t, cfg.instruction_source, batch)
-        # a template is usable when none of its fields is unavailable (each field asked once)
+        # a template is usable when its map need is met and none of its fields is unavailable
+        # (each field asked once for all templates)
         unavailable = {n for n in needed if not d.available(n)}
         usable = [
             tpl
             for tpl, map_required, needs in plan
             if (d.has_map or not map_required) and unavailable.isdisjoint(needs)
-        ]  # = [tpl for tpl in ts.templates if _supported(tpl, d)]
+        ]
         counts["map_templates_skipped"] += 0 if d.has_map else n_map_templates
         if d.incomplete:
             counts["samples_padded"] += 1
@@ -303,12 +298,7 @@ def _nearest_many(times: np.ndarray, query: np.ndarray) -> list[int | None]:
     the same distance); None for all when ``times`` is empty."""
     if not len(times):
         return [None] * len(query)
-    i = np.searchsorted(times, query)
-    left = times[np.clip(i - 1, 0, len(times) - 1)]
-    right = times[np.clip(i, 0, len(times) - 1)]
-    # left exists when i > 0; right when i < n; on a tie the earlier (left) one wins
-    take_right = (i == 0) | ((i < len(times)) & (np.abs(right - query) < np.abs(left - query)))
-    return np.where(take_right, right, left).tolist()  # type: ignore[no-any-return]
+    return times[nearest_native_indices(times, query)].tolist()  # type: ignore[no-any-return]
 
 
 def _structured_answer(tpl: Template, d: Description) -> dict[str, Any]:

@@ -32,9 +32,29 @@ from functools import cached_property
 
 import numpy as np
 
-from drivecore.behavior.common import _SHARED_FUT, _SHARED_PAST, DT_NS, RATE_HZ, phase_grid
-from drivecore.behavior.controls import DERIVED, MEASURED, ControlSignals, control_signals, indicator_of
+from drivecore.behavior.common import (
+    _SHARED_FUT,
+    _SHARED_PAST,
+    AHEAD_M,
+    DT_NS,
+    RATE_HZ,
+    heading_change,
+    phase_grid,
+)
+from drivecore.behavior.controls import (
+    DERIVED,
+    HALF_WINDOW_S,
+    MEASURED,
+    MIN_SPEED_MPS,
+    ControlSignals,
+    control_signals,
+    half_window_steps,
+    indicator_config,
+    indicator_of,
+)
 from drivecore.behavior.instructions import (
+    MIN_PATH_M,
+    ROUTE_SPACING_M,
     Instructions,
     InstructionSegment,
     _route_instructions_of,
@@ -43,8 +63,10 @@ from drivecore.behavior.instructions import (
     format_instructions,
     gt_instructions,
     route_instructions,
+    step_codes,
 )
 from drivecore.behavior.meta_actions import (
+    LANE_STEP,
     MetaActionConfig,
     MetaActions,
     _lane_change_of,
@@ -54,26 +76,14 @@ from drivecore.behavior.meta_actions import (
 )
 from drivecore.behavior.state import EgoStateNow, LeadStates, _ego_state_at, ego_state_now
 from drivecore.behavior.waypoints import future_waypoints, history_waypoints
-from drivecore.geometry import SE2
+from drivecore.geometry import SE2, wrap_angle
 from drivecore.mapquery import map_index
-from drivecore.samples import LogLike, ego_centers_xy
+from drivecore.samples import LogLike, ego_centers_xy, nearest_native_indices
 from drivecore.schema import TurnIndicator
 
 _C = _SHARED_PAST  # the current step's column in a 2 s / 8 s window
 _W = _SHARED_PAST + _SHARED_FUT + 1  # the window's width (101 steps)
 _DEFAULT_META = MetaActionConfig()
-# control_signals' defaults: +-0.2 s differences, 0.5 m/s, the indicator from 4 s, 0.5 rad
-_CTRL_HALF = 2
-_CTRL_MIN_SPEED = 0.5
-_INDICATOR_CFG = MetaActionConfig(
-    speed_horizon_s=4.0, direction_horizon_s=4.0, lane_change_horizon_s=4.0, turn_rad=0.5
-)
-
-
-def _heading_change(yaw: np.ndarray) -> np.ndarray:
-    """Per row of ``yaw`` (rad, one window per row): the sum of its wrapped step-to-step
-    changes, as the per-sample functions sum one window's."""
-    return (np.mod(np.diff(yaw, axis=1) + np.pi, 2 * np.pi) - np.pi).sum(axis=1)
 
 
 class SampleBatch:
@@ -137,7 +147,7 @@ class SampleBatch:
         dx, dy = self._x - px[:, None], self._y - py[:, None]
         self._lx = c * dx + s * dy
         self._ly = -s * dx + c * dy
-        self._lyaw = np.pi - np.mod(np.pi - (self._yaw - pyaw[:, None]), 2.0 * np.pi)
+        self._lyaw = np.asarray(wrap_angle(self._yaw - pyaw[:, None]))
         self._pose = (px, py, pyaw)
 
     def row(self, t_ns: int) -> int | None:
@@ -210,17 +220,17 @@ class SampleBatch:
 
         last = steps(max(cfg.speed_horizon_s, cfg.direction_horizon_s, cfg.lane_change_horizon_s))
         v = self._speed[:, _C : _C + last + 1]
-        v_now, v_end = v[:, 0], v[:, min(steps(cfg.speed_horizon_s), last)]
-        kd = min(steps(cfg.direction_horizon_s), last)
-        yaw = self._yaw[:, _C : _C + kd + 1]
-        dpsi = _heading_change(yaw)
+        # each horizon's steps are within the longest's (round is monotone): no min needed
+        v_now, v_end = v[:, 0], v[:, steps(cfg.speed_horizon_s)]
+        kd = steps(cfg.direction_horizon_s)
+        dpsi = heading_change(self._yaw[:, _C : _C + kd + 1])
         if kd > 0:
             lx, ly = self._lx[:, _C : _C + kd + 1], self._ly[:, _C : _C + kd + 1]
             path_len = np.hypot(np.diff(lx, axis=1), np.diff(ly, axis=1)).sum(axis=1)
         else:
             path_len = np.zeros(self.n)
-        kl = min(steps(cfg.lane_change_horizon_s), last)
-        ks = np.arange(0, kl + 1, int(0.5 * RATE_HZ))
+        kl = steps(cfg.lane_change_horizon_s)
+        ks = np.arange(0, kl + 1, LANE_STEP)
         if ks[-1] != kl:
             ks = np.append(ks, kl)
         cols = _C + ks
@@ -266,15 +276,13 @@ class SampleBatch:
     @cached_property
     def _controls(self) -> list[ControlSignals]:
         src, ego = self.source, self.source.ego
-        h = _CTRL_HALF
+        h = half_window_steps(HALF_WINDOW_S)
         a, b = _C - h, _C + h  # the +-0.2 s span (the (1 s, 8 s) window is complete)
         dt = (b - a) / RATE_HZ
-        yaw = self._yaw[:, a : b + 1]
-        dyaw = _heading_change(yaw)
-        yaw_rate = dyaw / dt
+        yaw_rate = heading_change(self._yaw[:, a : b + 1]) / dt
         seg = np.hypot(np.diff(self._x[:, a : b + 1], axis=1), np.diff(self._y[:, a : b + 1], axis=1))
         speed_d = seg.sum(axis=1) / dt
-        moving = ~(speed_d < _CTRL_MIN_SPEED)  # derived_steering's test (a NaN speed counts as moving)
+        moving = ~(speed_d < MIN_SPEED_MPS)  # derived_steering's test (a NaN speed counts as moving)
         with np.errstate(divide="ignore", invalid="ignore"):
             steer_d = np.where(
                 moving, np.arctan(src.meta.ego_wheelbase_m * yaw_rate / np.where(moving, speed_d, 1.0)), 0.0
@@ -296,15 +304,11 @@ class SampleBatch:
                 v1, v0 = step(b), step(a)
                 speed = speed_d.tolist()
             accel, accel_src = ((v1 - v0) / ((b - a) / RATE_HZ)).tolist(), DERIVED
-        n_native = len(ego.t_ns)
         near: list[int] | None = None
         if (ego.throttle is not None and ego.brake is not None) or ego.turn_indicator is not None:
-            # the native step nearest each time (the first of equals, as argmin), a block at a time
-            near = []
-            block = max(1, 2_000_000 // max(n_native, 1))
-            for k in range(0, self.n, block):
-                q = self._t[k : k + block]
-                near += np.abs(ego.t_ns[None, :] - q[:, None]).argmin(axis=1).tolist()
+            # the native step nearest each time (the earlier of two as near, as argmin)
+            near = nearest_native_indices(ego.t_ns, self._t).tolist()
+        indicator_cfg = indicator_config()
         out = []
         for r in range(self.n):
             throttle = brake = None
@@ -316,7 +320,7 @@ class SampleBatch:
                 assert near is not None
                 ind, ind_src = TurnIndicator(int(ego.turn_indicator[near[r]])), MEASURED
             else:
-                ind, ind_src = indicator_of(self.meta_actions(int(self._t[r]), _INDICATOR_CFG)), DERIVED
+                ind, ind_src = indicator_of(self.meta_actions(int(self._t[r]), indicator_cfg)), DERIVED
             out.append(
                 ControlSignals(
                     steering_rad=float(steering[r]),
@@ -353,23 +357,23 @@ class SampleBatch:
         )
         length = ds.sum(axis=1).tolist()
         h = self._lyaw[:, a:]
-        code = np.where(h > 0.5, 1, np.where(h < -0.5, 2, np.where(ds > 0.1, 0, 3)))
+        code = step_codes(h, ds)
         out = []
         for r, n in enumerate(length):
-            segs = [InstructionSegment("stop", 0.0)] if n < 0.5 else _runs(code[r], ds[r], True)
+            segs = [InstructionSegment("stop", 0.0)] if n < MIN_PATH_M else _runs(code[r], ds[r], True)
             out.append(Instructions("gt", tuple(segs), format_instructions(segs), n))
         return out
 
     # ---- the map queries at the current pose -----------------------------------------------------
     def route_instructions(self, t_ns: int) -> Instructions:
-        """:func:`route_instructions` with its defaults (120 m of route path)."""
+        """:func:`route_instructions` with its defaults (``AHEAD_M`` of route path)."""
         pose = self.pose(t_ns)
         if pose is None:
             return route_instructions(self.source, t_ns)
-        return _route_instructions_of(_route_poses_at(self.source, SE2(*pose), 120.0, 1.0), {})
+        return _route_instructions_of(_route_poses_at(self.source, SE2(*pose), AHEAD_M, ROUTE_SPACING_M), {})
 
     def ego_state_now(self, t_ns: int, *, lane: bool = True, crosswalk: bool = True) -> EgoStateNow:
-        """:func:`ego_state_now` with its 120 m horizon (the lead vehicle from :attr:`lead_states`)."""
+        """:func:`ego_state_now` with its ``AHEAD_M`` horizon (the lead vehicle from :attr:`lead_states`)."""
         r = self.row(t_ns)
         if r is None:
             return ego_state_now(
@@ -383,7 +387,9 @@ class SampleBatch:
             float(self._ay[r, _C]),
             float(self._yr[r, _C]),
         )
-        return _ego_state_at(self.source, t_ns, SE2(*pose), motion, 120.0, lane, crosswalk, self.lead_states)
+        return _ego_state_at(
+            self.source, t_ns, SE2(*pose), motion, AHEAD_M, lane, crosswalk, self.lead_states
+        )
 
     # ---- lead vehicle ----------------------------------------------------------------------------
     @cached_property

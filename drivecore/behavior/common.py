@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from drivecore.geometry import SE2
+from drivecore.geometry import SE2, clip01
 from drivecore.samples import NS_PER_S, EgoStates, LogLike, ego_center_xy, ego_states_at
 from drivecore.schema import EgoTrack
 
@@ -17,6 +17,8 @@ DT_NS = NS_PER_S // RATE_HZ
 # the cached grid reaches this far past either end of the track (longest window: 2 s past, 8 s
 # future); steps outside the track are invalid there as in a direct interpolation
 _GRID_MARGIN_STEPS = 10 * RATE_HZ
+# how far ahead (m) the route path and the ego state's path, distances and lead vehicle reach
+AHEAD_M = 120.0
 
 
 @dataclass
@@ -49,6 +51,15 @@ _STATE_FIELDS = tuple(f.name for f in fields(EgoStates))
 _MAX_PHASES_SEEN = 256
 
 
+def _cache_of(ego: EgoTrack) -> _EgoGrids:
+    """The grid cache of ``ego``, made empty on first use."""
+    cache = _GRIDS.get(ego)
+    if cache is None:
+        cache = _EgoGrids({}, {})
+        _GRIDS[ego] = cache
+    return cache
+
+
 def _direct(ego: EgoTrack, t: int, n_past: int, n_fut: int) -> EgoStates:
     return ego_states_at(ego, t + np.arange(-n_past, n_fut + 1, dtype=np.int64) * DT_NS)
 
@@ -67,10 +78,7 @@ def _grid_states(ego: EgoTrack, t_ns: int, n_past: int, n_fut: int) -> EgoStates
     phase = t % DT_NS
     if len(ego) == 0:
         return _direct(ego, t, n_past, n_fut)
-    cache = _GRIDS.get(ego)
-    if cache is None:
-        cache = _EgoGrids({}, {})
-        _GRIDS[ego] = cache
+    cache = _cache_of(ego)
     got = cache.grids.get(phase)
     if got is None:
         first = cache.first_t.setdefault(phase, t)
@@ -112,10 +120,7 @@ def phase_grid(ego: EgoTrack, phase: int) -> tuple[int, EgoStates] | None:
     track."""
     if len(ego) == 0:
         return None
-    cache = _GRIDS.get(ego)
-    if cache is None:
-        cache = _EgoGrids({}, {})
-        _GRIDS[ego] = cache
+    cache = _cache_of(ego)
     got = cache.grids.get(int(phase))
     return got if got is not None else _make_grid(ego, cache, int(phase))
 
@@ -208,6 +213,15 @@ def window_view(source: LogLike, t_ns: int, past_s: float = 2.0, future_s: float
     return got
 
 
+def heading_change(yaw: np.ndarray) -> np.ndarray:
+    """The sum of the wrapped step-to-step changes of ``yaw`` (rad) along its last axis: the
+    heading change (left positive) of a window, or of each row of a stack of windows (a row sum
+    of a C-contiguous stack is reduced with the 1-D sum's pairwise summation, so each row gets
+    the single window's value bit for bit). A 1-D ``yaw`` gives a 0-d value."""
+    steps = yaw[..., 1:] - yaw[..., :-1]  # np.diff's subtraction
+    return (np.mod(steps + np.pi, 2 * np.pi) - np.pi).sum(axis=-1)  # type: ignore[no-any-return]
+
+
 def centre_of(source: LogLike, x: float, y: float, yaw: float) -> tuple[float, float]:
     return ego_center_xy(source.meta, x, y, yaw)
 
@@ -225,10 +239,7 @@ def project_points(poly: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.nd
     cum = np.concatenate([[0.0], np.cumsum(seg_len)])[:-1]
     ap = pts[:, None, :] - a[None, :, :]
     u = (ap * ab[None]).sum(-1) / seg_len[None] ** 2
-    # np.clip(u, 0, 1) as maximum then minimum with the bounds first, without clip's Python-level
-    # dispatch: the same values (checked bit for bit, NaN and signed zeros included, with numpy 2
-    # on x86-64; another SIMD path could differ in a zero's sign)
-    uc = np.minimum(1.0, np.maximum(0.0, u))
+    uc = clip01(u)
     # let the first/last segment extend so points before/after the path get s < 0 / s > L
     uc[:, 0] = np.minimum(u[:, 0], 1.0)
     uc[:, -1] = np.maximum(u[:, -1], 0.0) if len(seg_len) > 1 else u[:, -1]

@@ -17,12 +17,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivecore.behavior.common import RATE_HZ, window_view
+from drivecore.behavior.common import RATE_HZ, heading_change, window_view
 from drivecore.behavior.meta_actions import MetaActionConfig, MetaActions, meta_actions
 from drivecore.samples import LogLike
 from drivecore.schema import TurnIndicator
 
 MEASURED, DERIVED = "measured", "derived"
+# the defaults of :func:`control_signals` (see the module docstring)
+HALF_WINDOW_S = 0.2
+MIN_SPEED_MPS = 0.5
+INDICATOR_HORIZON_S = 4.0
+INDICATOR_TURN_RAD = 0.5
 
 
 @dataclass(frozen=True)
@@ -44,15 +49,36 @@ class ControlSignals:
     yaw_rate_radps: float
 
 
+def half_window_steps(half_window_s: float) -> int:
+    """The central differences' half-width in 10 Hz steps (at least one)."""
+    return max(1, int(round(half_window_s * RATE_HZ)))
+
+
+def indicator_config(
+    horizon_s: float = INDICATOR_HORIZON_S, turn_rad: float = INDICATOR_TURN_RAD
+) -> MetaActionConfig:
+    """The meta-action bands a derived turn indicator is read from: every horizon ``horizon_s``
+    (at most 8 s) and the turn threshold ``turn_rad``."""
+    h = min(horizon_s, 8.0)
+    return MetaActionConfig(
+        speed_horizon_s=h, direction_horizon_s=h, lane_change_horizon_s=h, turn_rad=turn_rad
+    )
+
+
 def derived_steering(
-    xy: np.ndarray, yaw: np.ndarray, cur: int, wheelbase_m: float, half: int = 2, min_speed_mps: float = 0.5
+    xy: np.ndarray,
+    yaw: np.ndarray,
+    cur: int,
+    wheelbase_m: float,
+    half: int = half_window_steps(HALF_WINDOW_S),
+    min_speed_mps: float = MIN_SPEED_MPS,
 ) -> tuple[float, float, float]:
     """(steering_rad, yaw_rate_radps, speed_mps) at index ``cur`` of a 10 Hz (x, y, yaw) track."""
     lo, hi = max(0, cur - half), min(len(xy) - 1, cur + half)
     if hi == lo:
         return 0.0, 0.0, 0.0
     dt = (hi - lo) / RATE_HZ
-    dyaw = float(np.sum(np.mod(np.diff(yaw[lo : hi + 1]) + np.pi, 2 * np.pi) - np.pi))
+    dyaw = float(heading_change(yaw[lo : hi + 1]))
     yaw_rate = dyaw / dt
     speed = float(np.hypot(*np.diff(xy[lo : hi + 1], axis=0).T).sum()) / dt
     if speed < min_speed_mps:
@@ -76,16 +102,16 @@ def indicator_of(ma: MetaActions) -> TurnIndicator:
 def control_signals(
     source: LogLike,
     t_ns: int,
-    half_window_s: float = 0.2,
-    min_speed_mps: float = 0.5,
-    indicator_horizon_s: float = 4.0,
-    indicator_turn_rad: float = 0.5,
+    half_window_s: float = HALF_WINDOW_S,
+    min_speed_mps: float = MIN_SPEED_MPS,
+    indicator_horizon_s: float = INDICATOR_HORIZON_S,
+    indicator_turn_rad: float = INDICATOR_TURN_RAD,
 ) -> ControlSignals:
     """Control signals of the ego at ``t_ns`` (see the module docstring for the derivations)."""
     w = window_view(source, t_ns, 1.0, 8.0)
     st, c = w.states, w.cur
     ego = source.ego
-    half = max(1, int(round(half_window_s * RATE_HZ)))
+    half = half_window_steps(half_window_s)
     valid = np.flatnonzero(st.valid)
     lo, hi = int(valid[0]), int(valid[-1])
     sl = slice(lo, hi + 1)
@@ -119,14 +145,7 @@ def control_signals(
         i = int(np.argmin(np.abs(ego.t_ns - int(t_ns)))) if i_now is None else i_now
         ind, ind_src = TurnIndicator(int(ego.turn_indicator[i])), MEASURED
     else:
-        h = min(indicator_horizon_s, 8.0)
-        ma = meta_actions(
-            source,
-            t_ns,
-            MetaActionConfig(
-                speed_horizon_s=h, direction_horizon_s=h, lane_change_horizon_s=h, turn_rad=indicator_turn_rad
-            ),
-        )
+        ma = meta_actions(source, t_ns, indicator_config(indicator_horizon_s, indicator_turn_rad))
         ind, ind_src = indicator_of(ma), DERIVED
     return ControlSignals(
         steering_rad=steering,

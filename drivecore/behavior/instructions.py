@@ -19,8 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivecore.behavior.common import centre_of, window_view
-from drivecore.geometry import SE2
+from drivecore.behavior.common import AHEAD_M, centre_of, window_view
+from drivecore.geometry import SE2, headings, resample_polyline, segment_lengths
 from drivecore.mapquery import map_index
 from drivecore.samples import LogLike
 
@@ -30,6 +30,11 @@ _TEXT = {"straight": "Go straight", "left": "Turn left", "right": "Turn right"}
 _PARSE = re.compile(r"(Go straight|Turn left|Turn right) for (\d+(?:\.\d+)?)\s*m", re.IGNORECASE)
 KEEP_GOING = "Keep going."
 STOP = "Stop."
+# the defaults of :func:`instruction_segments` (see the module docstring)
+HEADING_RAD = 0.5
+STOP_STEP_M = 0.1
+MIN_PATH_M = 0.5
+ROUTE_SPACING_M = 1.0  # the route path's pose spacing (m)
 
 
 @dataclass(frozen=True)
@@ -50,10 +55,10 @@ class Instructions:
 
 def instruction_segments(
     poses: np.ndarray,
-    heading_rad: float = 0.5,
-    stop_step_m: float = 0.1,
+    heading_rad: float = HEADING_RAD,
+    stop_step_m: float = STOP_STEP_M,
     drop_stop: bool = True,
-    min_path_m: float = 0.5,
+    min_path_m: float = MIN_PATH_M,
 ) -> list[InstructionSegment]:
     """Segments from (N, 3) poses (x, y, heading relative to the current ego; ego frame). The
     first step is measured from the origin (the ego)."""
@@ -67,17 +72,22 @@ def _segments(
     p = np.asarray(poses, np.float64).reshape(-1, 3)
     if not len(p):
         return [], 0.0
-    xy = np.concatenate([[[0.0, 0.0]], p[:, :2]])
-    d = xy[1:] - xy[:-1]  # np.diff's subtraction, without its Python-level wrapper
-    ds = np.hypot(d[:, 0], d[:, 1])
+    ds = segment_lengths(np.concatenate([[[0.0, 0.0]], p[:, :2]]))
     length = float(ds.sum())
     if drop_stop and length < min_path_m:
         return [InstructionSegment("stop", 0.0)], length
-    # each step's command (the elementwise comparisons of the plain form), then the runs of one
-    # command; stop steps are dropped first so their neighbours merge
-    h = p[:, 2]
-    code = np.where(h > heading_rad, 1, np.where(h < -heading_rad, 2, np.where(ds > stop_step_m, 0, 3)))
-    return _runs(code, ds, drop_stop), length
+    # each step's command, then the runs of one command; stop steps are dropped first so their
+    # neighbours merge
+    return _runs(step_codes(p[:, 2], ds, heading_rad, stop_step_m), ds, drop_stop), length
+
+
+def step_codes(
+    h: np.ndarray, ds: np.ndarray, heading_rad: float = HEADING_RAD, stop_step_m: float = STOP_STEP_M
+) -> np.ndarray:
+    """Each step's command code (an index into ``COMMANDS``) from its relative heading ``h``
+    (rad) and its length ``ds`` (m), elementwise (any shape): left above ``heading_rad``, right
+    below -``heading_rad``, else straight if it moved more than ``stop_step_m``, else stop."""
+    return np.where(h > heading_rad, 1, np.where(h < -heading_rad, 2, np.where(ds > stop_step_m, 0, 3)))
 
 
 def _runs(code: np.ndarray, ds: np.ndarray, drop_stop: bool) -> list[InstructionSegment]:
@@ -101,7 +111,13 @@ def _runs(code: np.ndarray, ds: np.ndarray, drop_stop: bool) -> list[Instruction
 def _from_poses(source_name: str, poses: np.ndarray, kw: dict[str, float]) -> Instructions:
     """The instructions of (N, 3) ego-frame poses; the path length is the segments' own sum of
     steps (the same number :func:`instruction_segments` compares with ``min_path_m``)."""
-    opts = {"heading_rad": 0.5, "stop_step_m": 0.1, "drop_stop": True, "min_path_m": 0.5, **kw}
+    opts = {
+        "heading_rad": HEADING_RAD,
+        "stop_step_m": STOP_STEP_M,
+        "drop_stop": True,
+        "min_path_m": MIN_PATH_M,
+        **kw,
+    }
     segs, length = _segments(poses, **opts)  # type: ignore[arg-type]
     return Instructions(source_name, tuple(segs), format_instructions(segs), length)
 
@@ -134,7 +150,7 @@ def gt_instructions(source: LogLike, t_ns: int, future_s: float = 8.0, **kw: flo
 
 
 def route_poses(
-    source: LogLike, t_ns: int, max_length_m: float = 120.0, spacing_m: float = 1.0
+    source: LogLike, t_ns: int, max_length_m: float = AHEAD_M, spacing_m: float = ROUTE_SPACING_M
 ) -> np.ndarray:
     """The route path ahead as (N, 3) ego-frame poses (x, y, relative heading) every
     ``spacing_m``, from the ego centre's projection on its lane; (0, 3) when off the map."""
@@ -153,26 +169,14 @@ def _route_poses_at(source: LogLike, pose: SE2, max_length_m: float, spacing_m: 
     if path is None or path.length_m < spacing_m:
         return np.zeros((0, 3))
     n = int(path.length_m // spacing_m) + 1
-    pts = _resampled(path.xy, path.s, n)
-    local = pose.apply_inverse(pts)
-    d = local[1:] - local[:-1]  # headings(local) (n >= 2 points): np.diff's subtraction inline
-    h = np.arctan2(d[:, 1], d[:, 0])
-    return np.concatenate([local, np.concatenate([h, h[-1:]])[:, None]], -1)[1:]
+    # the path's arc length is known (its s): not measured again
+    local = pose.apply_inverse(resample_polyline(path.xy, n, path.s))
+    return np.concatenate([local, headings(local)[:, None]], -1)[1:]
 
 
-def _resampled(xy: np.ndarray, s: np.ndarray, n: int) -> np.ndarray:
-    """``resample_polyline(xy, n)`` of an (N >= 2, 2) path of positive length whose arc length
-    ``s`` (m, ``arc_length(xy)``: a :class:`~drivecore.mapquery.PathAhead`'s ``s``) is known:
-    the same steps without measuring the path again."""
-    if n <= 0:
-        raise ValueError("n must be positive")  # as resample_polyline (a negative spacing)
-    keep = np.concatenate([[True], (s[1:] - s[:-1]) > 0])
-    s, xy = s[keep], xy[keep]
-    t = np.linspace(0.0, s[-1], n)
-    return np.stack([np.interp(t, s, xy[:, 0]), np.interp(t, s, xy[:, 1])], axis=-1)
-
-
-def route_instructions(source: LogLike, t_ns: int, max_length_m: float = 120.0, **kw: float) -> Instructions:
+def route_instructions(
+    source: LogLike, t_ns: int, max_length_m: float = AHEAD_M, **kw: float
+) -> Instructions:
     """Instructions from the route/reference path (lane centrelines along the route)."""
     return _route_instructions_of(route_poses(source, t_ns, max_length_m), kw)
 

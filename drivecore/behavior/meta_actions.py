@@ -21,13 +21,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivecore.behavior.common import DT_NS, RATE_HZ, EgoWindow, centre_of, window_view
+from drivecore.behavior.common import DT_NS, RATE_HZ, EgoWindow, centre_of, heading_change, window_view
 from drivecore.mapquery import DEFAULT_LANE_WIDTH_M, LANE_CHANGE_LEFT, detect_lane_changes, map_index
 from drivecore.samples import LogLike, ego_centers_xy, ego_states_at
 
 SPEED_ACTIONS = ("stop", "slow", "keep", "accelerate")
 DIRECTIONS = ("straight", "left_turn", "right_turn", "u_turn")
 LANE_CHANGES = ("none", "left", "right")
+# the lane-change test reads the ego's lane every 0.5 s of its horizon (10 Hz steps)
+LANE_STEP = int(0.5 * RATE_HZ)
 
 
 @dataclass(frozen=True)
@@ -118,8 +120,7 @@ def meta_actions(source: LogLike, t_ns: int, cfg: MetaActionConfig | None = None
     speed = speed_class(v_now, v_end, cfg)
 
     k = end(cfg.direction_horizon_s)
-    steps = np.mod(np.diff(st.yaw_rad[c : k + 1]) + np.pi, 2 * np.pi) - np.pi
-    dpsi = float(steps.sum())
+    dpsi = float(heading_change(st.yaw_rad[c : k + 1]))
     path_len = float(np.hypot(*np.diff(w.local_xy[c : k + 1], axis=0).T).sum()) if k > c else 0.0
     direction = direction_class(path_len, dpsi, cfg)
 
@@ -141,8 +142,8 @@ def prefetch_lanes(source: LogLike, times_ns: Sequence[int], cfg: MetaActionConf
     if source.map.is_empty or not len(times_ns):
         return
     cfg = cfg or MetaActionConfig()
-    step = int(0.5 * RATE_HZ) * DT_NS
-    n = int(round(cfg.lane_change_horizon_s * RATE_HZ)) // int(0.5 * RATE_HZ)
+    step = LANE_STEP * DT_NS
+    n = int(round(cfg.lane_change_horizon_s * RATE_HZ)) // LANE_STEP
     offs = np.arange(n + 1, dtype=np.int64) * step
     q = np.unique(np.asarray(times_ns, np.int64)[:, None] + offs[None, :])
     # the grid windows hold these very values (the interpolation is elementwise in time)
@@ -157,8 +158,7 @@ def prefetch_lanes(source: LogLike, times_ns: Sequence[int], cfg: MetaActionConf
 
 def _lane_change(source: LogLike, w: EgoWindow, c: int, k: int, cfg: MetaActionConfig) -> tuple[str, str]:
     st = w.states
-    step = int(0.5 * RATE_HZ)
-    ks = np.arange(c, k + 1, step)
+    ks = np.arange(c, k + 1, LANE_STEP)
     if ks[-1] != k:
         ks = np.append(ks, k)
     cx, cy = centre_of(source, w.pose.x, w.pose.y, w.pose.yaw)

@@ -7,8 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivecore.behavior.common import centre_of, project_points, window_view
-from drivecore.geometry import SE2
+from drivecore.behavior.common import AHEAD_M, centre_of, project_points, window_view
+from drivecore.geometry import SE2, segment_lengths
 from drivecore.mapquery import LanePosition, PathAhead, map_index
 from drivecore.samples import LogLike, agent_states_at
 from drivecore.schema import AgentTracks, AgentType
@@ -47,7 +47,9 @@ class EgoStateNow:
     lead: LeadVehicle | None
 
 
-def ego_path(source: LogLike, t_ns: int, max_length_m: float = 120.0) -> tuple[PathAhead | None, np.ndarray]:
+def ego_path(
+    source: LogLike, t_ns: int, max_length_m: float = AHEAD_M
+) -> tuple[PathAhead | None, np.ndarray]:
     """The path ahead from the ego centre along the route (or the straightest successors), and
     the straight-ahead fallback polyline (world frame) used when the map does not cover the ego."""
     w = window_view(source, t_ns, 0.0, 0.0)
@@ -96,9 +98,8 @@ def lead_vehicle(
     if not len(near):
         return None
     s, lat = project_points(path_xy, np.stack([xo[near], yo[near]], -1))
-    # the path's steps once (np.diff's subtraction), for its length and its cumulative length
-    step_xy = path_xy[1:] - path_xy[:-1]
-    steps = np.hypot(step_xy[:, 0], step_xy[:, 1])
+    # the path's steps once, for its length and its cumulative length
+    steps = segment_lengths(path_xy)
     path_len = float(steps.sum())
     inside = (s > 0) & (s <= path_len) & (np.abs(lat) <= max_lateral_m)
     if not inside.any():
@@ -129,6 +130,11 @@ def lead_candidates(ag: AgentTracks, t_ns: int) -> LeadCandidates | None:
     rows = _lead_rows(ag.types)
     if len(rows) == 0:
         return None
+    return _candidates_at(ag, rows, t_ns)
+
+
+def _candidates_at(ag: AgentTracks, rows: np.ndarray, t_ns: int) -> LeadCandidates:
+    """:func:`lead_candidates` of the (non-empty) lead rows ``rows`` of ``ag``."""
     st = agent_states_at(ag, np.array([int(t_ns)]), rows)
     return rows, st.x_m[:, 0], st.y_m[:, 0], st.vx_mps[:, 0], st.vy_mps[:, 0], st.valid[:, 0]
 
@@ -141,14 +147,16 @@ class LeadStates:
     def __init__(self, ag: AgentTracks, times_ns: Sequence[int]) -> None:
         self.agents = ag
         q = np.unique(np.asarray(times_ns, np.int64))
-        self.rows = _lead_rows(ag.types) if len(ag) else np.zeros(0, np.int64)
+        self.rows = _lead_rows(ag.types)
         self.col = {t: k for k, t in enumerate(q.tolist())}
         self.states = agent_states_at(ag, q, self.rows) if len(self.rows) and len(q) else None
 
     def at(self, t_ns: int) -> LeadCandidates | None:
+        if not len(self.rows):
+            return None  # no lead-type agent (or none at all): as lead_candidates
         k = self.col.get(int(t_ns))
         if self.states is None or k is None:
-            return lead_candidates(self.agents, t_ns) if len(self.agents) else None
+            return _candidates_at(self.agents, self.rows, t_ns)  # the rows found once
         st = self.states
         return self.rows, st.x_m[:, k], st.y_m[:, k], st.vx_mps[:, k], st.vy_mps[:, k], st.valid[:, k]
 
@@ -166,7 +174,7 @@ def _lead_rows(types: np.ndarray) -> np.ndarray:
 def ego_state_now(
     source: LogLike,
     t_ns: int,
-    horizon_m: float = 120.0,
+    horizon_m: float = AHEAD_M,
     *,
     lane: bool = True,
     crosswalk: bool = True,

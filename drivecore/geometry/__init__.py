@@ -6,9 +6,11 @@ ego frame. Yaw is counter-clockwise from +x and wrapped to (-pi, pi].
 
 from drivecore.geometry.polyline import (
     arc_length,
+    clip01,
     headings,
     project_to_polyline,
     resample_polyline,
+    segment_lengths,
 )
 from drivecore.geometry.se import (
     SE2,
@@ -26,6 +28,7 @@ from drivecore.geometry.se import (
 __all__ = [
     "SE2",
     "arc_length",
+    "clip01",
     "compose_se3",
     "headings",
     "invert_se3",
@@ -34,6 +37,7 @@ __all__ = [
     "quat_from_yaw",
     "quat_wxyz_from_matrix",
     "resample_polyline",
+    "segment_lengths",
     "se3_from_quat_translation",
     "transform_points_se3",
     "wrap_angle",

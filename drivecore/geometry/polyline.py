@@ -4,27 +4,48 @@ from __future__ import annotations
 
 import numpy as np
 
+# The helpers below difference neighbours as ``a[1:] - a[:-1]``: np.diff's very subtraction
+# (the same values), without its Python-level wrapper, which costs more than the arithmetic on
+# the short paths of a sample's description.
+
+
+def clip01(u: np.ndarray) -> np.ndarray:
+    """``np.clip(u, 0, 1)`` as maximum then minimum with the bounds first, without clip's
+    Python-level dispatch (a projection's segment parameter, once per query on hot paths): the
+    same values, checked bit for bit, NaN and signed zeros included, with numpy 2 on x86-64;
+    another SIMD path could differ in a zero's sign."""
+    return np.minimum(1.0, np.maximum(0.0, u))
+
+
+def segment_lengths(xy: np.ndarray) -> np.ndarray:
+    """Length (m) of each of the N - 1 steps of an (N, 2) polyline; (0,) for N < 2."""
+    xy = np.asarray(xy, dtype=np.float64)[:, :2]
+    d = xy[1:] - xy[:-1]
+    return np.hypot(d[:, 0], d[:, 1])
+
 
 def arc_length(xy: np.ndarray) -> np.ndarray:
     """Cumulative arc length (N,) in metres of an (N, 2) polyline, starting at 0."""
     xy = np.asarray(xy, dtype=np.float64)
     if len(xy) == 0:
         return np.zeros(0)
-    seg = np.hypot(*np.diff(xy[:, :2], axis=0).T) if len(xy) > 1 else np.zeros(0)
-    return np.concatenate([[0.0], np.cumsum(seg)])
+    return np.concatenate([[0.0], np.cumsum(segment_lengths(xy))])
 
 
-def resample_polyline(xy: np.ndarray, n: int) -> np.ndarray:
-    """Resample an (N, 2) polyline to ``n`` points evenly spaced in arc length."""
+def resample_polyline(xy: np.ndarray, n: int, s: np.ndarray | None = None) -> np.ndarray:
+    """Resample an (N, 2) polyline to ``n`` points evenly spaced in arc length. ``s`` may hold
+    ``arc_length(xy)`` when the caller has it already (e.g. a
+    :class:`~drivecore.mapquery.PathAhead`'s ``s``): the same points without measuring again."""
     xy = np.asarray(xy, dtype=np.float64)[:, :2]
     if n <= 0:
         raise ValueError("n must be positive")
     if len(xy) == 1:
         return np.repeat(xy, n, axis=0)
-    s = arc_length(xy)
+    if s is None:
+        s = arc_length(xy)
     if s[-1] <= 0:
         return np.repeat(xy[:1], n, axis=0)
-    keep = np.concatenate([[True], np.diff(s) > 0])
+    keep = np.concatenate([[True], (s[1:] - s[:-1]) > 0])
     s, xy = s[keep], xy[keep]
     t = np.linspace(0.0, s[-1], n)
     return np.stack([np.interp(t, s, xy[:, 0]), np.interp(t, s, xy[:, 1])], axis=-1)
@@ -36,7 +57,7 @@ def headings(xy: np.ndarray) -> np.ndarray:
     xy = np.asarray(xy, dtype=np.float64)
     if len(xy) < 2:
         return np.zeros(len(xy))
-    d = np.diff(xy[:, :2], axis=0)
+    d = xy[1:, :2] - xy[:-1, :2]
     h = np.arctan2(d[:, 1], d[:, 0])
     return np.concatenate([h, h[-1:]])
 

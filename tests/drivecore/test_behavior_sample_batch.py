@@ -10,7 +10,9 @@ import dataclasses
 import numpy as np
 import pytest
 
+import drivecore.behavior.batch as batch_mod
 import drivecore.behavior.common as common
+import drivecore.behavior.state as state_mod
 from drivecore.behavior import (
     LeadStates,
     control_signals,
@@ -22,10 +24,11 @@ from drivecore.behavior import (
     meta_actions,
     route_instructions,
 )
-from drivecore.behavior.batch import _INDICATOR_CFG, SampleBatch
+from drivecore.behavior.batch import SampleBatch
 from drivecore.behavior.common import window_view
+from drivecore.behavior.controls import indicator_config
 from drivecore.behavior.meta_actions import MetaActionConfig
-from drivecore.schema import Log
+from drivecore.schema import AgentType, Log
 from tests.drivecore.test_behavior_batch import _center_log
 from tests.drivecore.test_behavior_cache import _shifted, _times
 from tests.drivecore.test_behavior_shared import _bits, _logs, _valid_now
@@ -99,7 +102,9 @@ def test_every_answer_equals_the_per_sample_function() -> None:
             assert _bits(batch.history_waypoints(t)) == _bits(history_waypoints(log, t))
             assert _bits(batch.meta_actions(t)) == _bits(meta_actions(log, t))
             assert _bits(batch.meta_actions(t, indicator)) == _bits(meta_actions(log, t, indicator))
-            assert _bits(batch.meta_actions(t, _INDICATOR_CFG)) == _bits(meta_actions(log, t, _INDICATOR_CFG))
+            assert _bits(batch.meta_actions(t, indicator_config())) == _bits(
+                meta_actions(log, t, indicator_config())
+            )
             assert _bits(batch.control_signals(t)) == _bits(control_signals(log, t))
             assert _bits(batch.gt_instructions(t)) == _bits(gt_instructions(log, t))
             assert _bits(batch.route_instructions(t)) == _bits(route_instructions(log, t))
@@ -122,30 +127,77 @@ def test_every_answer_equals_the_per_sample_function() -> None:
     assert n_rows > 200 and n_fallback > 20
 
 
-def test_an_empty_or_single_time_batch_answers_per_sample() -> None:
+def test_an_empty_or_single_time_batch_answers_per_sample(monkeypatch: pytest.MonkeyPatch) -> None:
     log = straight_log(n_steps=120)
     t = int(log.ego.t_ns[0]) + 3_000_000_000
+    calls: list[str] = []
+
+    def counted(name: str):  # the batch module's per-sample function, counting its calls
+        f = getattr(batch_mod, name)
+
+        def wrapper(*args, **kw):
+            calls.append(name)
+            return f(*args, **kw)
+
+        return wrapper
+
+    for name in ("meta_actions", "control_signals", "gt_instructions", "future_waypoints"):
+        monkeypatch.setattr(batch_mod, name, counted(name))
     for times in ([], [t]):
         batch = SampleBatch(log, times)
         assert batch.row(t) is None and batch.n == 0 and batch.motion(t) is None
-        assert _bits(batch.meta_actions(t)) == _bits(meta_actions(log, t))
-        assert _bits(batch.control_signals(t)) == _bits(control_signals(log, t))
+        calls.clear()
+        batch.meta_actions(t), batch.control_signals(t), batch.gt_instructions(t), batch.future_waypoints(t)
+        # each answer came from its per-sample function (the batch has no row for t)
+        assert calls == ["meta_actions", "control_signals", "gt_instructions", "future_waypoints"]
+    # and a batch of two times on one grid answers both itself, calling none of them
+    batch = SampleBatch(log, [t, t + 1_000_000_000])
+    calls.clear()
+    assert batch.row(t) is not None
+    batch.meta_actions(t), batch.control_signals(t), batch.gt_instructions(t), batch.future_waypoints(t)
+    assert calls == []
 
 
-def test_lead_states_equal_the_single_time_candidates() -> None:
+def test_lead_states_equal_the_single_time_candidates(monkeypatch: pytest.MonkeyPatch) -> None:
     logs = [lg for lg in _logs() if len(lg.agents)]
     assert logs
+    interpolations = []
+    real_states_at = state_mod.agent_states_at
+
+    def counted(*args, **kw):
+        interpolations.append(len(args[1]))
+        return real_states_at(*args, **kw)
+
+    monkeypatch.setattr(state_mod, "agent_states_at", counted)
     for log in logs:
         times = [t for t in _times(log) if _valid_now(log, t)]
+        interpolations.clear()
         states = LeadStates(log.agents, times[::2])  # every other time: the rest alone
-        for t in times:
-            assert _bits(states.at(t)) == _bits(lead_candidates(log.agents, t))
+        assert interpolations == [len(set(times[::2]))]  # the batch's times in one interpolation
+        for k, t in enumerate(times):
+            interpolations.clear()
+            got = states.at(t)
+            # a time of the batch reads its column; any other is interpolated alone (the
+            # fallback, with the lead rows found once), and both equal the single-time call
+            assert interpolations == ([] if k % 2 == 0 else [1])
+            assert _bits(got) == _bits(lead_candidates(log.agents, t))
         batch = SampleBatch(log, times)
         for t in times:
             ref = ego_state_now(log, t)
             assert _bits(ego_state_now(log, t, lead_states=batch.lead_states)) == _bits(ref)
     none = _shifted(straight_log(n_steps=80, log_id="none"), 0)
-    assert LeadStates(none.agents, _times(none)).at(int(none.ego.t_ns[40])) is None
+    assert len(none.agents) == 0
+    interpolations.clear()
+    states = LeadStates(none.agents, _times(none))
+    assert states.at(int(none.ego.t_ns[40])) is None and states.at(int(none.ego.t_ns[40]) + 1) is None
+    assert interpolations == []  # no agent: nothing is interpolated
+    walkers = [{"x0": 20.0, "y0": 0.0, "vx": 1.0, "type": AgentType.PEDESTRIAN}]
+    peds = straight_log(n_steps=80, agents=walkers, log_id="peds")
+    t = int(peds.ego.t_ns[40])
+    states = LeadStates(peds.agents, [t])
+    assert len(peds.agents) == 1 and lead_candidates(peds.agents, t) is None
+    assert states.at(t) is None and states.at(t + 1) is None
+    assert interpolations == []  # agents but none of a lead type: nothing is interpolated
 
 
 def test_row_sums_and_elementwise_functions_equal_their_1d_forms() -> None:

@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 
 from drivecore import store as store_mod
-from drivecore.behavior.instructions import _resampled
 from drivecore.geometry import resample_polyline
 from drivecore.mapquery import map_index
 from drivecore.schema import VectorMap
@@ -123,11 +122,11 @@ def test_route_resampling_from_the_path_arc_length_equals_resample_polyline() ->
             if p.length_m < spacing:
                 continue
             k = int(p.length_m // spacing) + 1
-            assert _bits(_resampled(p.xy, p.s, k)) == _bits(resample_polyline(p.xy, k))
+            assert _bits(resample_polyline(p.xy, k, p.s)) == _bits(resample_polyline(p.xy, k))
             n += 1
     assert n > 100
     with pytest.raises(ValueError):
-        _resampled(np.zeros((2, 2)), np.array([0.0, 1.0]), 0)
+        resample_polyline(np.zeros((2, 2)), 0, np.array([0.0, 1.0]))
 
 
 def test_clearing_the_caches_reads_and_indexes_the_map_again(tmp_path: Path) -> None:
